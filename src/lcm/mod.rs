@@ -1,0 +1,5 @@
+//! LCM: the message trait, the generated message types, and the transport over liblcm.
+
+pub mod message;
+pub mod transport;
+pub use message::{DecodeError, LcmMessage};

@@ -1,0 +1,1 @@
+//! Safe wrapper over liblcm (bindgen). (Placeholder.)

@@ -1,0 +1,1 @@
+//! The learned dynamics model: MLP, normalisation, Adam training, model file. (Placeholder.)

@@ -1,0 +1,1 @@
+//! MPC planners over the learned model. (Placeholder.)

@@ -1,0 +1,1 @@
+//! The MuJoCo plant and the `mbmpc sim` process. (Placeholder.)
