@@ -18,6 +18,16 @@ pub enum DecodeError {
     Invalid { field: &'static str, why: String },
 }
 
+/// Why a message could not be encoded: a variable array whose length disagrees with
+/// its count member, or a string with an interior NUL.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum EncodeError {
+    #[error("{field}: array length {len} disagrees with its count member {count}")]
+    Length { field: &'static str, len: usize, count: i64 },
+    #[error("{field}: string contains a NUL byte")]
+    Nul { field: &'static str },
+}
+
 /// An LCM message type: `encode` writes the 8-byte fingerprint then the fields
 /// (big-endian); `decode` checks the fingerprint and the whole buffer.
 pub trait LcmMessage: Sized {
@@ -25,13 +35,14 @@ pub trait LcmMessage: Sized {
     const TYPE_NAME: &'static str;
     /// The fingerprint exactly as lcm-gen computes it (the hash with its rotation).
     fn fingerprint() -> u64;
-    /// Appends the encoded message (fingerprint first) to `buf`.
-    fn encode_into(&self, buf: &mut Vec<u8>);
+    /// Appends the encoded message (fingerprint first) to `buf`. On error `buf` is left
+    /// as it was.
+    fn encode_into(&self, buf: &mut Vec<u8>) -> Result<(), EncodeError>;
     /// Encodes into a new buffer.
-    fn encode(&self) -> Vec<u8> {
+    fn encode(&self) -> Result<Vec<u8>, EncodeError> {
         let mut buf = Vec::new();
-        self.encode_into(&mut buf);
-        buf
+        self.encode_into(&mut buf)?;
+        Ok(buf)
     }
     /// Decodes a whole buffer (fingerprint first); trailing bytes are an error.
     fn decode(buf: &[u8]) -> Result<Self, DecodeError>;

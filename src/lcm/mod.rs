@@ -2,4 +2,4 @@
 
 pub mod message;
 pub mod transport;
-pub use message::{DecodeError, LcmMessage};
+pub use message::{DecodeError, EncodeError, LcmMessage};
