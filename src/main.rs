@@ -1,4 +1,10 @@
 //! The `mbmpc` binary: thin; parses the command line and calls the library.
+use clap::Parser;
+
 fn main() {
-    println!("mbmpc");
+    let cli = mbmpc::cli::Cli::parse();
+    if let Err(e) = mbmpc::cli::main_result(cli) {
+        eprintln!("mbmpc: error: {e:#}");
+        std::process::exit(1);
+    }
 }

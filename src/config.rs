@@ -1,0 +1,435 @@
+//! The experiment configuration: one TOML file, inline `--set a.b=c` overrides, relative
+//! paths resolved against the file, and the resolved config written back out so that
+//! every process of a run reads exactly the same settings.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::cost::CostConfig;
+use crate::model::train::TrainConfig;
+use crate::planner::PlannerConfig;
+use crate::sim::plant::PlantConfig;
+use crate::task::TaskConfig;
+
+/// Why a configuration could not be used. Every variant names the file (or the
+/// override) and, where it can, the key.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("cannot read config {path}: {source}")]
+    Read {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("config {path}: {message}")]
+    Parse { path: PathBuf, message: String },
+    #[error("config {path}: override `{set}`: {why}")]
+    Override {
+        path: PathBuf,
+        set: String,
+        why: String,
+    },
+    #[error("config {path}: key `{key}`: {why}")]
+    Invalid {
+        path: PathBuf,
+        key: String,
+        why: String,
+    },
+    #[error("cannot write config {path}: {source}")]
+    Write {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+}
+
+/// The whole experiment: the task, the plant that realises it, the cost the planner
+/// minimises, the planner, the learned model, the learning loop and the transport.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    /// The task: episode length, action bounds, termination, success, evaluation cost.
+    pub task: TaskConfig,
+    /// The MuJoCo plant: MJCF file, the joints/actuators/sites that make state and action.
+    pub plant: PlantConfig,
+    /// The cost the planner minimises over its horizon (thesis eqs. 4.10, 4.16, 4.17).
+    pub cost: CostConfig,
+    /// The MPC optimizer (`kind = "random_shooting" | "cem" | "gradient"`).
+    pub planner: PlannerConfig,
+    /// The dynamics model and its training (thesis 3.3).
+    pub model: TrainConfig,
+    /// How the initial data set is collected (Algorithm 1, line 1).
+    pub initial: InitialConfig,
+    /// The learning loop: iterations, episodes, exploration, seed.
+    pub experiment: ExperimentConfig,
+    /// LCM transport and the step protocol.
+    #[serde(default)]
+    pub lcm: LcmConfig,
+}
+
+/// The policy an episode runs, as carried by `episode_control_t.policy`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PolicyKind {
+    /// Uniform random actions within the task's bounds (thesis 3.2's initial policy).
+    Random,
+    /// Joint-space PD toward the task's target plus noise (thesis 4.4.1, eq. 4.15).
+    Pd,
+    /// MPC over the current model, with epsilon-greedy exploration.
+    Mpc,
+}
+
+impl PolicyKind {
+    /// The `robot_command_t.POLICY_*` code of this policy.
+    pub fn code(self) -> i8 {
+        match self {
+            PolicyKind::Random => 0,
+            PolicyKind::Pd => 1,
+            PolicyKind::Mpc => 2,
+        }
+    }
+    /// The policy for a `POLICY_*` code.
+    pub fn from_code(code: i8) -> Option<PolicyKind> {
+        match code {
+            0 => Some(PolicyKind::Random),
+            1 => Some(PolicyKind::Pd),
+            2 => Some(PolicyKind::Mpc),
+            _ => None,
+        }
+    }
+}
+
+/// Initial data collection.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct InitialConfig {
+    /// Policy of the initial episodes: `random` (cart-pole) or `pd` (insertion).
+    pub policy: PolicyKind,
+    /// Number of initial episodes (cart-pole: 50; insertion: 15).
+    pub episodes: usize,
+    /// Steps per initial episode (cart-pole: 50; insertion: 100).
+    pub steps: usize,
+}
+
+/// The learning loop of Algorithm 1.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ExperimentConfig {
+    /// Learning iterations (train, then `episodes` MPC episodes). Cart-pole: 10.
+    pub iterations: usize,
+    /// MPC episodes per iteration. Thesis: 5.
+    pub episodes: usize,
+    /// Run seed; every random stream (initial states, exploration, sampling, training)
+    /// derives from it, the iteration and the episode. Default 0.
+    #[serde(default)]
+    pub seed: u64,
+    /// Probability of a random action instead of the planner's at each MPC step
+    /// (epsilon-greedy, Algorithm 1 line 9). Default 0.
+    #[serde(default)]
+    pub epsilon: f64,
+    /// Range of the exploration action as a fraction of the action bounds
+    /// (the "limited range" of Algorithm 1 line 10). Default 0.5.
+    #[serde(default = "default_explore_range")]
+    pub explore_range: f64,
+}
+
+fn default_explore_range() -> f64 {
+    0.5
+}
+
+/// How the plant advances.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum StepMode {
+    /// The plant publishes state k and waits for the command answering k: deterministic,
+    /// as fast as the CPU allows. The default for experiments.
+    #[default]
+    Lockstep,
+    /// The plant steps on the wall clock and applies the latest command (zero-order
+    /// hold); a late command is not applied (zero torque, counted as a fault).
+    Realtime,
+}
+
+/// LCM transport and step protocol settings.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LcmConfig {
+    /// LCM URL. Default: `LCM_DEFAULT_URL` if set, else `udpm://239.255.76.67:7667?ttl=0`.
+    /// The runner writes the effective URL into the resolved config.
+    #[serde(default)]
+    pub url: Option<String>,
+    /// Prefix of every channel name, so experiments side by side never mix. Default `MBMPC_`.
+    #[serde(default = "default_prefix")]
+    pub prefix: String,
+    /// Step protocol. Default `lockstep`.
+    #[serde(default)]
+    pub mode: StepMode,
+    /// Lock-step: the plant re-publishes a state after this long without its command, ms.
+    /// Default 200.
+    #[serde(default = "default_resend_ms")]
+    pub resend_ms: u64,
+    /// Lock-step: the plant gives up on an episode (status fault) after this long
+    /// without a command, ms. Real-time: a command older than this is not applied.
+    /// Default 5000 (lock-step) — set about one control period for real time.
+    #[serde(default = "default_command_timeout_ms")]
+    pub command_timeout_ms: u64,
+    /// The runner's timeout for one episode, s. Default 120.
+    #[serde(default = "default_episode_timeout_s")]
+    pub episode_timeout_s: f64,
+    /// The runner's timeout for one training run, s. Default 900.
+    #[serde(default = "default_train_timeout_s")]
+    pub train_timeout_s: f64,
+}
+
+fn default_prefix() -> String {
+    "MBMPC_".into()
+}
+fn default_resend_ms() -> u64 {
+    200
+}
+fn default_command_timeout_ms() -> u64 {
+    5000
+}
+fn default_episode_timeout_s() -> f64 {
+    120.0
+}
+fn default_train_timeout_s() -> f64 {
+    900.0
+}
+
+impl Default for LcmConfig {
+    fn default() -> Self {
+        LcmConfig {
+            url: None,
+            prefix: default_prefix(),
+            mode: StepMode::default(),
+            resend_ms: default_resend_ms(),
+            command_timeout_ms: default_command_timeout_ms(),
+            episode_timeout_s: default_episode_timeout_s(),
+            train_timeout_s: default_train_timeout_s(),
+        }
+    }
+}
+
+/// The channel names of one run, all under the configured prefix.
+#[derive(Debug, Clone)]
+pub struct Channels {
+    pub state: String,
+    pub command: String,
+    pub episode: String,
+    pub report: String,
+    pub model: String,
+    pub model_status: String,
+    pub process: String,
+}
+
+impl LcmConfig {
+    pub fn channels(&self) -> Channels {
+        let p = &self.prefix;
+        Channels {
+            state: format!("{p}STATE"),
+            command: format!("{p}COMMAND"),
+            episode: format!("{p}EPISODE"),
+            report: format!("{p}EPISODE_REPORT"),
+            model: format!("{p}MODEL"),
+            model_status: format!("{p}MODEL_STATUS"),
+            process: format!("{p}PROCESS_STATUS"),
+        }
+    }
+}
+
+/// A loaded configuration and where it came from.
+#[derive(Debug, Clone)]
+pub struct Loaded {
+    pub config: Config,
+    pub path: PathBuf,
+}
+
+/// Reads `path`, applies `overrides` (`a.b=c`, the value parsed as TOML, else taken as a
+/// string), resolves relative paths against the file's folder and checks the result.
+pub fn load(path: &Path, overrides: &[String]) -> Result<Loaded, ConfigError> {
+    let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let mut value: toml::Value = toml::from_str(&text).map_err(|e| ConfigError::Parse {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    })?;
+    for set in overrides {
+        apply_override(&mut value, set).map_err(|why| ConfigError::Override {
+            path: path.to_path_buf(),
+            set: set.clone(),
+            why,
+        })?;
+    }
+    let mut config: Config =
+        Config::deserialize(value).map_err(|e: toml::de::Error| ConfigError::Parse {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })?;
+    let base = path
+        .parent()
+        .map(Path::to_path_buf)
+        .unwrap_or_else(|| PathBuf::from("."));
+    let base = std::fs::canonicalize(&base).unwrap_or(base);
+    config.plant.model = resolve_path(&base, &config.plant.model);
+    config.validate().map_err(|(key, why)| ConfigError::Invalid {
+        path: path.to_path_buf(),
+        key,
+        why,
+    })?;
+    Ok(Loaded {
+        config,
+        path: path.to_path_buf(),
+    })
+}
+
+fn resolve_path(base: &Path, p: &Path) -> PathBuf {
+    if p.is_absolute() {
+        p.to_path_buf()
+    } else {
+        let joined = base.join(p);
+        std::fs::canonicalize(&joined).unwrap_or(joined)
+    }
+}
+
+/// Sets `a.b.c = value` in a TOML tree. The key must exist already unless its parent
+/// table exists (so that optional keys can be set); unknown keys are caught when the
+/// tree is deserialised.
+fn apply_override(root: &mut toml::Value, set: &str) -> Result<(), String> {
+    let (key, raw) = set
+        .split_once('=')
+        .ok_or_else(|| "expected key=value".to_string())?;
+    let key = key.trim();
+    if key.is_empty() {
+        return Err("empty key".into());
+    }
+    let raw = raw.trim();
+    let value: toml::Value = toml::from_str::<toml::Table>(&format!("v = {raw}"))
+        .ok()
+        .and_then(|mut t| t.remove("v"))
+        .unwrap_or_else(|| toml::Value::String(raw.to_string()));
+    let parts: Vec<&str> = key.split('.').collect();
+    let mut node = root;
+    for (i, part) in parts.iter().enumerate() {
+        let table = node
+            .as_table_mut()
+            .ok_or_else(|| format!("`{}` is not a table", parts[..i].join(".")))?;
+        if i + 1 == parts.len() {
+            table.insert((*part).to_string(), value);
+            return Ok(());
+        }
+        node = table
+            .entry((*part).to_string())
+            .or_insert_with(|| toml::Value::Table(toml::Table::new()));
+    }
+    Ok(())
+}
+
+impl Config {
+    /// State dimension: joint positions and velocities, tracked points' positions and
+    /// velocities.
+    pub fn state_dim(&self) -> usize {
+        self.plant.joints.len() * 2 + self.plant.points.len() * 6
+    }
+    /// Action dimension: one per actuator.
+    pub fn action_dim(&self) -> usize {
+        self.plant.actuators.len()
+    }
+
+    /// Names of the state vector's entries, in order (`q_<joint>`, `qd_<joint>`,
+    /// `p_<site>_x`..., `pd_<site>_x`...).
+    pub fn state_names(&self) -> Vec<String> {
+        let mut names = Vec::with_capacity(self.state_dim());
+        for j in &self.plant.joints {
+            names.push(format!("q_{j}"));
+        }
+        for j in &self.plant.joints {
+            names.push(format!("qd_{j}"));
+        }
+        for prefix in ["p", "pd"] {
+            for s in &self.plant.points {
+                for a in ["x", "y", "z"] {
+                    names.push(format!("{prefix}_{s}_{a}"));
+                }
+            }
+        }
+        names
+    }
+    /// Names of the action's entries (`u_<actuator>`).
+    pub fn action_names(&self) -> Vec<String> {
+        self.plant
+            .actuators
+            .iter()
+            .map(|a| format!("u_{a}"))
+            .collect()
+    }
+
+    /// Cross-section checks; the error names the key.
+    pub fn validate(&self) -> Result<(), (String, String)> {
+        let m = self.action_dim();
+        let n = self.state_dim();
+        if m == 0 {
+            return Err(("plant.actuators".into(), "at least one actuator".into()));
+        }
+        self.task.validate(n, m)?;
+        crate::cost::Cost::new(&self.cost, n, m).map_err(|e| ("cost".to_string(), e.to_string()))?;
+        if !(0.0..=1.0).contains(&self.experiment.epsilon) {
+            return Err(("experiment.epsilon".into(), "must be in [0, 1]".into()));
+        }
+        if !(0.0..=1.0).contains(&self.experiment.explore_range) {
+            return Err(("experiment.explore_range".into(), "must be in [0, 1]".into()));
+        }
+        if self.initial.policy == PolicyKind::Mpc {
+            return Err((
+                "initial.policy".into(),
+                "the initial data cannot come from MPC (there is no model yet)".into(),
+            ));
+        }
+        if self.initial.policy == PolicyKind::Pd && self.task.pd.is_none() {
+            return Err(("task.pd".into(), "initial.policy = \"pd\" needs [task.pd]".into()));
+        }
+        if self.initial.steps == 0 || self.task.steps == 0 {
+            return Err(("task.steps".into(), "episodes need at least one step".into()));
+        }
+        if let Some(url) = &self.lcm.url {
+            crate::lcm::transport::check_url(url).map_err(|e| ("lcm.url".to_string(), e.to_string()))?;
+        }
+        Ok(())
+    }
+
+    /// The config as TOML text (the run directory's `config.toml`).
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).unwrap_or_else(|e| format!("# cannot serialise: {e}\n"))
+    }
+}
+
+/// Writes the resolved config atomically.
+pub fn write_resolved(config: &Config, path: &Path) -> Result<(), ConfigError> {
+    let text = format!(
+        "# Resolved mbmpc configuration: every process of this run read this file.\n{}",
+        config.to_toml()
+    );
+    crate::fsutil::write_atomic(path, text.as_bytes()).map_err(|source| ConfigError::Write {
+        path: path.to_path_buf(),
+        source,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn override_parses_values_and_strings() {
+        let mut v: toml::Value = toml::from_str("[a]\nb = 1\n").unwrap();
+        apply_override(&mut v, "a.b=2.5").unwrap();
+        apply_override(&mut v, "a.c=hello").unwrap();
+        apply_override(&mut v, "a.d=[1, 2]").unwrap();
+        assert_eq!(v["a"]["b"].as_float(), Some(2.5));
+        assert_eq!(v["a"]["c"].as_str(), Some("hello"));
+        assert_eq!(v["a"]["d"].as_array().map(|a| a.len()), Some(2));
+        assert!(apply_override(&mut v, "novalue").is_err());
+        assert!(apply_override(&mut v, "a.b.c=1").is_err());
+    }
+}

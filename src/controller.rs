@@ -1,0 +1,187 @@
+//! The controller as pure computation: given a state, the action of the episode's
+//! policy (random, PD, or MPC over the learned model with epsilon-greedy exploration).
+//! `mbmpc control` wraps it in an LCM loop; nothing here does I/O. Every action it
+//! returns is finite and within the task's bounds.
+
+use rand::{Rng, SeedableRng};
+use rand_pcg::Pcg64Mcg;
+
+use crate::config::{Config, PolicyKind};
+use crate::cost::Cost;
+use crate::model::DynamicsModel;
+use crate::planner::{self, Planner};
+use crate::seeds::{stream_seed, Stream};
+
+/// One decision.
+#[derive(Debug, Clone)]
+pub struct Action {
+    /// Torques/forces, within bounds.
+    pub u: Vec<f64>,
+    /// `robot_command_t.POLICY_*`.
+    pub policy: i8,
+    /// The planner's predicted cost over its horizon (0 when no planner ran).
+    pub predicted_cost: f64,
+}
+
+pub struct Controller {
+    config: Config,
+    cost: Cost,
+    planner: Box<dyn Planner>,
+    model: Option<DynamicsModel>,
+    policy: PolicyKind,
+    rng: Pcg64Mcg,
+    x32: Vec<f32>,
+}
+
+/// The `POLICY_*` codes of robot_command_t.
+pub const POLICY_EXPLORE: i8 = 3;
+pub const POLICY_FALLBACK: i8 = 4;
+
+impl Controller {
+    pub fn new(config: &Config) -> anyhow::Result<Controller> {
+        let n = config.state_dim();
+        let m = config.action_dim();
+        let cost = Cost::new(&config.cost, n, m)?;
+        let lo: Vec<f32> = config.task.action_low.iter().map(|&v| v as f32).collect();
+        let hi: Vec<f32> = config.task.action_high.iter().map(|&v| v as f32).collect();
+        let planner = planner::build(&config.planner, n, m, &lo, &hi, config.experiment.seed)?;
+        Ok(Controller {
+            config: config.clone(),
+            cost,
+            planner,
+            model: None,
+            policy: PolicyKind::Random,
+            rng: Pcg64Mcg::seed_from_u64(0),
+            x32: vec![0.0; n],
+        })
+    }
+
+    /// Checks a model against the task and makes it the current one.
+    pub fn set_model(&mut self, model: DynamicsModel) -> Result<(), String> {
+        model
+            .validate(self.config.state_dim(), self.config.action_dim())
+            .map_err(|e| e.to_string())?;
+        self.model = Some(model);
+        Ok(())
+    }
+
+    pub fn has_model(&self) -> bool {
+        self.model.is_some()
+    }
+
+    /// Starts an episode: its policy and its random streams.
+    pub fn begin_episode(&mut self, policy: PolicyKind, seed: u64) {
+        self.policy = policy;
+        self.rng = Pcg64Mcg::seed_from_u64(stream_seed(seed, Stream::Control));
+        self.planner.reseed(stream_seed(seed, Stream::Planner));
+        self.planner.reset();
+    }
+
+    fn uniform(&mut self, scale: f64) -> Vec<f64> {
+        let t = &self.config.task;
+        (0..t.action_low.len())
+            .map(|i| {
+                let (lo, hi) = (t.action_low[i], t.action_high[i]);
+                let mid = 0.5 * (lo + hi);
+                let half = 0.5 * (hi - lo) * scale;
+                if half > 0.0 {
+                    self.rng.gen_range(mid - half..=mid + half)
+                } else {
+                    mid
+                }
+            })
+            .collect()
+    }
+
+    /// The action for state `x` (the model's state layout).
+    pub fn act(&mut self, x: &[f64]) -> Action {
+        let m = self.config.action_dim();
+        let mut action = if x.len() != self.config.state_dim() || x.iter().any(|v| !v.is_finite()) {
+            Action {
+                u: vec![0.0; m],
+                policy: POLICY_FALLBACK,
+                predicted_cost: 0.0,
+            }
+        } else {
+            match self.policy {
+                PolicyKind::Random => Action {
+                    u: self.uniform(1.0),
+                    policy: PolicyKind::Random.code(),
+                    predicted_cost: 0.0,
+                },
+                PolicyKind::Pd => self.pd(x),
+                PolicyKind::Mpc => self.mpc(x),
+            }
+        };
+        self.config.task.clamp_action(&mut action.u);
+        if !action.predicted_cost.is_finite() {
+            action.predicted_cost = 0.0;
+        }
+        action
+    }
+
+    fn pd(&mut self, x: &[f64]) -> Action {
+        let m = self.config.action_dim();
+        let nj = self.config.plant.joints.len();
+        let Some(pd) = self.config.task.pd.clone() else {
+            return Action {
+                u: vec![0.0; m],
+                policy: POLICY_FALLBACK,
+                predicted_cost: 0.0,
+            };
+        };
+        let noise = self.uniform(pd.noise);
+        let t = &self.config.task;
+        let u = (0..m)
+            .map(|j| {
+                let mid = 0.5 * (t.action_low[j] + t.action_high[j]);
+                pd.kp * (pd.target[j] - x[j]) - pd.kd * x[nj + j] + (noise[j] - mid)
+            })
+            .collect();
+        Action {
+            u,
+            policy: PolicyKind::Pd.code(),
+            predicted_cost: 0.0,
+        }
+    }
+
+    fn mpc(&mut self, x: &[f64]) -> Action {
+        let m = self.config.action_dim();
+        let eps = self.config.experiment.epsilon;
+        if eps > 0.0 && self.rng.gen::<f64>() < eps {
+            let scale = self.config.experiment.explore_range;
+            return Action {
+                u: self.uniform(scale),
+                policy: POLICY_EXPLORE,
+                predicted_cost: 0.0,
+            };
+        }
+        let Some(model) = self.model.as_ref() else {
+            return Action {
+                u: vec![0.0; m],
+                policy: POLICY_FALLBACK,
+                predicted_cost: 0.0,
+            };
+        };
+        for (d, s) in self.x32.iter_mut().zip(x) {
+            *d = *s as f32;
+        }
+        match self.planner.plan(model, &self.cost, &self.x32) {
+            Ok(plan) if !plan.fallback => Action {
+                u: plan.action.iter().map(|&v| v as f64).collect(),
+                policy: PolicyKind::Mpc.code(),
+                predicted_cost: plan.predicted_cost as f64,
+            },
+            Ok(plan) => Action {
+                u: plan.action.iter().map(|&v| v as f64).collect(),
+                policy: POLICY_FALLBACK,
+                predicted_cost: 0.0,
+            },
+            Err(_) => Action {
+                u: vec![0.0; m],
+                policy: POLICY_FALLBACK,
+                predicted_cost: 0.0,
+            },
+        }
+    }
+}

@@ -1,0 +1,261 @@
+//! The aggregated data set `dataset.csv`: one transition (s_k, u_k, s_k+1) per row with
+//! its iteration, episode and step, columns named after the task's joints, points and
+//! actuators. The logger appends; the trainer and the runner read.
+
+use std::fs::{File, OpenOptions};
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+
+use crate::model::data::Transitions;
+
+#[derive(Debug, thiserror::Error)]
+pub enum DatasetError {
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{path}: {source}")]
+    Csv { path: PathBuf, source: csv::Error },
+    #[error("{path}: header does not match this task: expected {expected} columns `{first}`..., found `{found}`")]
+    Header {
+        path: PathBuf,
+        expected: usize,
+        first: String,
+        found: String,
+    },
+    #[error("{path}: row {row}: {why}")]
+    Row {
+        path: PathBuf,
+        row: usize,
+        why: String,
+    },
+}
+
+/// One transition with its place in the run.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Row {
+    pub iteration: i32,
+    pub episode: i32,
+    pub step: i64,
+    pub x: Vec<f64>,
+    pub u: Vec<f64>,
+    pub x_next: Vec<f64>,
+}
+
+/// The header of a data set with these state and action names.
+pub fn header(state_names: &[String], action_names: &[String]) -> Vec<String> {
+    let mut h = vec!["iteration".into(), "episode".into(), "step".into()];
+    h.extend(state_names.iter().cloned());
+    h.extend(action_names.iter().cloned());
+    h.extend(state_names.iter().map(|n| format!("next_{n}")));
+    h
+}
+
+/// Appends rows to `dataset.csv`; writes the header when the file is new and checks it
+/// when the file exists.
+pub struct DatasetWriter {
+    path: PathBuf,
+    file: BufWriter<File>,
+    columns: usize,
+}
+
+impl DatasetWriter {
+    pub fn open(path: &Path, header: &[String]) -> Result<DatasetWriter, DatasetError> {
+        let io = |source| DatasetError::Io {
+            path: path.to_path_buf(),
+            source,
+        };
+        let exists = path.exists() && std::fs::metadata(path).map_err(io)?.len() > 0;
+        if exists {
+            let mut r = csv::Reader::from_path(path).map_err(|source| DatasetError::Csv {
+                path: path.to_path_buf(),
+                source,
+            })?;
+            let found = r.headers().map_err(|source| DatasetError::Csv {
+                path: path.to_path_buf(),
+                source,
+            })?;
+            if found.iter().ne(header.iter().map(String::as_str)) {
+                return Err(DatasetError::Header {
+                    path: path.to_path_buf(),
+                    expected: header.len(),
+                    first: header.iter().take(4).cloned().collect::<Vec<_>>().join(","),
+                    found: found.iter().take(4).collect::<Vec<_>>().join(","),
+                });
+            }
+        }
+        let file = OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(path)
+            .map_err(io)?;
+        let mut w = DatasetWriter {
+            path: path.to_path_buf(),
+            file: BufWriter::new(file),
+            columns: header.len(),
+        };
+        if !exists {
+            w.write_record(header.iter().map(String::as_str))?;
+        }
+        Ok(w)
+    }
+
+    fn write_record<'a>(&mut self, fields: impl Iterator<Item = &'a str>) -> Result<(), DatasetError> {
+        let mut line = String::new();
+        for (i, f) in fields.enumerate() {
+            if i > 0 {
+                line.push(',');
+            }
+            line.push_str(f);
+        }
+        line.push('\n');
+        self.file.write_all(line.as_bytes()).map_err(|source| DatasetError::Io {
+            path: self.path.clone(),
+            source,
+        })
+    }
+
+    /// Appends one row (buffered; see `sync`).
+    pub fn append(&mut self, row: &Row) -> Result<(), DatasetError> {
+        let n = 3 + row.x.len() + row.u.len() + row.x_next.len();
+        if n != self.columns {
+            return Err(DatasetError::Row {
+                path: self.path.clone(),
+                row: 0,
+                why: format!("{n} values for {} columns", self.columns),
+            });
+        }
+        let mut fields: Vec<String> = Vec::with_capacity(n);
+        fields.push(row.iteration.to_string());
+        fields.push(row.episode.to_string());
+        fields.push(row.step.to_string());
+        for v in row.x.iter().chain(&row.u).chain(&row.x_next) {
+            fields.push(format_f64(*v));
+        }
+        self.write_record(fields.iter().map(String::as_str))
+    }
+
+    /// Flushes and fsyncs: after this returns the rows survive a crash.
+    pub fn sync(&mut self) -> Result<(), DatasetError> {
+        let io = |source| DatasetError::Io {
+            path: self.path.clone(),
+            source,
+        };
+        self.file.flush().map_err(io)?;
+        self.file.get_ref().sync_all().map_err(io)
+    }
+}
+
+/// Shortest text that reads back to the same f64 (deterministic across runs).
+pub fn format_f64(v: f64) -> String {
+    if v.is_finite() {
+        let s = format!("{v:?}");
+        s
+    } else {
+        "NaN".into()
+    }
+}
+
+/// Reads every row of a data set.
+pub fn read_rows(path: &Path, state_dim: usize, action_dim: usize) -> Result<Vec<Row>, DatasetError> {
+    let csv_err = |source| DatasetError::Csv {
+        path: path.to_path_buf(),
+        source,
+    };
+    let mut r = csv::Reader::from_path(path).map_err(csv_err)?;
+    let want = 3 + 2 * state_dim + action_dim;
+    let hdr = r.headers().map_err(csv_err)?.clone();
+    if hdr.len() != want {
+        return Err(DatasetError::Header {
+            path: path.to_path_buf(),
+            expected: want,
+            first: "iteration,episode,step".into(),
+            found: hdr.iter().take(4).collect::<Vec<_>>().join(","),
+        });
+    }
+    let mut rows = Vec::new();
+    for (k, rec) in r.records().enumerate() {
+        let rec = rec.map_err(csv_err)?;
+        let bad = |why: String| DatasetError::Row {
+            path: path.to_path_buf(),
+            row: k + 1,
+            why,
+        };
+        if rec.len() != want {
+            return Err(bad(format!("{} fields, expected {want}", rec.len())));
+        }
+        let int = |i: usize| -> Result<i64, DatasetError> {
+            rec[i]
+                .parse::<i64>()
+                .map_err(|e| bad(format!("column {}: {e}", hdr[i].to_string())))
+        };
+        let mut vals = Vec::with_capacity(want - 3);
+        for i in 3..want {
+            let v: f64 = rec[i]
+                .parse()
+                .map_err(|e| bad(format!("column {}: {e}", &hdr[i])))?;
+            vals.push(v);
+        }
+        rows.push(Row {
+            iteration: int(0)? as i32,
+            episode: int(1)? as i32,
+            step: int(2)?,
+            x: vals[..state_dim].to_vec(),
+            u: vals[state_dim..state_dim + action_dim].to_vec(),
+            x_next: vals[state_dim + action_dim..].to_vec(),
+        });
+    }
+    Ok(rows)
+}
+
+/// Rows as the model's training set (f32). Rows with non-finite values are skipped.
+pub fn to_transitions(rows: &[Row], state_dim: usize, action_dim: usize) -> Transitions {
+    let mut t = Transitions::new(state_dim, action_dim);
+    for r in rows {
+        if r.x.iter().chain(&r.u).chain(&r.x_next).all(|v| v.is_finite()) {
+            let x: Vec<f32> = r.x.iter().map(|&v| v as f32).collect();
+            let u: Vec<f32> = r.u.iter().map(|&v| v as f32).collect();
+            let xn: Vec<f32> = r.x_next.iter().map(|&v| v as f32).collect();
+            t.push(&x, &u, &xn, r.iteration);
+        }
+    }
+    t
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn round_trip_and_header_check() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("dataset.csv");
+        let h = header(&["q_a".into(), "qd_a".into()], &["u_m".into()]);
+        let row = Row {
+            iteration: 2,
+            episode: 1,
+            step: 7,
+            x: vec![0.1, -1e-7],
+            u: vec![3.25],
+            x_next: vec![1.0 / 3.0, f64::MIN_POSITIVE],
+        };
+        {
+            let mut w = DatasetWriter::open(&path, &h).unwrap();
+            w.append(&row).unwrap();
+            w.sync().unwrap();
+        }
+        {
+            let mut w = DatasetWriter::open(&path, &h).unwrap();
+            w.append(&row).unwrap();
+            w.sync().unwrap();
+        }
+        let rows = read_rows(&path, 2, 1).unwrap();
+        assert_eq!(rows, vec![row.clone(), row]);
+        let other = header(&["q_b".into(), "qd_b".into()], &["u_m".into()]);
+        assert!(matches!(
+            DatasetWriter::open(&path, &other),
+            Err(DatasetError::Header { .. })
+        ));
+    }
+}

@@ -1,0 +1,106 @@
+//! What every mbmpc process loop shares: the LCM handle with the run's channels, the
+//! liveness heartbeat (`process_status_t`), clocks, and the stop flag set by SIGINT and
+//! SIGTERM.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+use anyhow::{Context, Result};
+
+use crate::config::{Channels, Config};
+use crate::lcm::transport::Lcm;
+use crate::msg::process_status_t;
+
+static STOP: AtomicBool = AtomicBool::new(false);
+
+extern "C" fn on_signal(_: libc::c_int) {
+    STOP.store(true, Ordering::SeqCst);
+}
+
+/// Installs SIGINT/SIGTERM handlers that only set the stop flag; loops poll `stopping()`.
+pub fn install_signal_handlers() {
+    // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
+    unsafe {
+        libc::signal(libc::SIGINT, on_signal as *const () as libc::sighandler_t);
+        libc::signal(libc::SIGTERM, on_signal as *const () as libc::sighandler_t);
+    }
+}
+
+/// True once SIGINT or SIGTERM arrived.
+pub fn stopping() -> bool {
+    STOP.load(Ordering::SeqCst)
+}
+
+/// Wall clock in microseconds since the Unix epoch.
+pub fn now_us() -> i64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.as_micros() as i64)
+        .unwrap_or(0)
+}
+
+/// Opens LCM at the config's URL (or the default) for a process of the run.
+pub fn open_lcm(config: &Config) -> Result<Lcm> {
+    let url = config.lcm.url.as_deref();
+    Lcm::new(url).with_context(|| format!("opening LCM at {}", url.unwrap_or("the default URL")))
+}
+
+/// Publishes READY at start, then a heartbeat about once a second, and EXITING or ERROR
+/// at the end.
+pub struct Heartbeat {
+    role: String,
+    channel: String,
+    last: Instant,
+    period: Duration,
+}
+
+impl Heartbeat {
+    pub fn start(lcm: &Lcm, channels: &Channels, role: &str) -> Heartbeat {
+        let hb = Heartbeat {
+            role: role.to_string(),
+            channel: channels.process.clone(),
+            last: Instant::now(),
+            period: Duration::from_millis(1000),
+        };
+        hb.send(lcm, process_status_t::STATE_READY, "");
+        hb
+    }
+
+    fn send(&self, lcm: &Lcm, state: i8, message: &str) {
+        let msg = process_status_t {
+            utime: now_us(),
+            process: self.role.clone(),
+            pid: std::process::id() as i32,
+            state,
+            message: message.to_string(),
+        };
+        if let Err(e) = lcm.publish(&self.channel, &msg) {
+            eprintln!("{}: cannot publish heartbeat: {e}", self.role);
+        }
+    }
+
+    /// Sends a heartbeat when one is due.
+    pub fn tick(&mut self, lcm: &Lcm) {
+        if self.last.elapsed() >= self.period {
+            self.last = Instant::now();
+            self.send(lcm, process_status_t::STATE_READY, "");
+        }
+    }
+
+    pub fn exiting(&self, lcm: &Lcm) {
+        self.send(lcm, process_status_t::STATE_EXITING, "");
+    }
+
+    pub fn error(&self, lcm: &Lcm, message: &str) {
+        self.send(lcm, process_status_t::STATE_ERROR, message);
+    }
+}
+
+/// Runs a process body and reports a failure on the process channel before returning it.
+pub fn report_errors(lcm: &Lcm, hb: &Heartbeat, result: Result<()>) -> Result<()> {
+    match &result {
+        Ok(()) => hb.exiting(lcm),
+        Err(e) => hb.error(lcm, &format!("{e:#}")),
+    }
+    result
+}

@@ -1,0 +1,71 @@
+//! `mbmpc train`: fits the dynamics model to the aggregated data set (thesis 3.3),
+//! writes the model file atomically and publishes `model_update_t`.
+
+use std::path::Path;
+
+use anyhow::{Context, Result};
+
+use crate::config::Config;
+use crate::dataset;
+use crate::model::train::{train, TrainReport};
+use crate::msg::model_update_t;
+use crate::seeds::{episode_seed, stream_seed, Stream};
+
+/// The training seed of an iteration.
+pub fn train_seed(config: &Config, iteration: i32) -> u64 {
+    stream_seed(episode_seed(config.experiment.seed, iteration, -1), Stream::Train)
+}
+
+/// Trains on `data` (windowed to the config's most recent iterations), writes `out`.
+/// Returns the report and the file's sha256.
+pub fn train_to_file(config: &Config, data: &Path, out: &Path, iteration: i32) -> Result<(TrainReport, String)> {
+    let n = config.state_dim();
+    let m = config.action_dim();
+    let rows = dataset::read_rows(data, n, m)?;
+    let mut t = dataset::to_transitions(&rows, n, m);
+    if let Some(w) = config.model.window_iterations {
+        t = t.window(w);
+    }
+    if t.len() == 0 {
+        anyhow::bail!("{}: no usable transitions to train on", data.display());
+    }
+    let (model, report) = train(&t, &config.model, train_seed(config, iteration))
+        .with_context(|| format!("training on {}", data.display()))?;
+    if let Some(dir) = out.parent() {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    crate::model::file::save(&model, &report, iteration, out)
+        .with_context(|| format!("writing model {}", out.display()))?;
+    let hash = crate::model::file::file_sha256(out)
+        .with_context(|| format!("hashing {}", out.display()))?;
+    Ok((report, hash))
+}
+
+pub fn run(config: &Config, data: &Path, out: &Path, iteration: i32, publish: bool) -> Result<()> {
+    let (report, hash) = train_to_file(config, data, out, iteration)?;
+    let abs = std::fs::canonicalize(out).unwrap_or_else(|_| out.to_path_buf());
+    eprintln!(
+        "train: iteration {iteration}: {} samples, train loss {:.3e}, validation loss {:.3e}, {:.1} s -> {}",
+        report.samples,
+        report.train_loss,
+        report.val_loss,
+        report.seconds,
+        abs.display()
+    );
+    if publish {
+        let lcm = crate::proc::open_lcm(config)?;
+        let msg = model_update_t {
+            utime: crate::proc::now_us(),
+            iteration,
+            model_path: abs.display().to_string(),
+            content_hash: hash,
+            samples: report.samples as i64,
+            train_loss: report.train_loss as f64,
+            val_loss: report.val_loss as f64,
+            status: model_update_t::STATUS_NEW,
+            message: String::new(),
+        };
+        lcm.publish(&config.lcm.channels().model, &msg)?;
+    }
+    Ok(())
+}
