@@ -120,7 +120,11 @@ fn zero_force_pole_falls_past_0_2_rad_within_2_s() {
         }
     }
     let k = fell_at.expect("pole passes 0.2 rad within 100 steps (2 s)");
-    eprintln!("zero force: theta > 0.2 rad after {} steps ({:.2} s)", k + 1, 0.02 * (k + 1) as f64);
+    eprintln!(
+        "zero force: theta > 0.2 rad after {} steps ({:.2} s)",
+        k + 1,
+        0.02 * (k + 1) as f64
+    );
 }
 
 #[test]
@@ -156,7 +160,11 @@ fn commands_are_clamped_to_ctrlrange() {
 
 #[test]
 fn unknown_names_are_errors_that_name_them_and_the_file() {
-    for (field, name) in [("joint", "nope_joint"), ("actuator", "nope_act"), ("site", "nope_site")] {
+    for (field, name) in [
+        ("joint", "nope_joint"),
+        ("actuator", "nope_act"),
+        ("site", "nope_site"),
+    ] {
         let mut cfg = config();
         match field {
             "joint" => cfg.joints.push(name.into()),
@@ -166,7 +174,10 @@ fn unknown_names_are_errors_that_name_them_and_the_file() {
         let err = Plant::load(&cfg).expect_err("unknown name");
         let msg = err.to_string();
         assert!(matches!(err, PlantError::UnknownName { .. }), "{msg}");
-        assert!(msg.contains(name) && msg.contains("cartpole.xml") && msg.contains(field), "{msg}");
+        assert!(
+            msg.contains(name) && msg.contains("cartpole.xml") && msg.contains(field),
+            "{msg}"
+        );
     }
     let mut cfg = config();
     cfg.keyframe = Some("nokey".into());
@@ -180,9 +191,15 @@ fn unknown_names_are_errors_that_name_them_and_the_file() {
 fn bad_control_period_and_vector_lengths_are_errors() {
     let mut cfg = config();
     cfg.control_period = 0.025;
-    assert!(matches!(Plant::load(&cfg), Err(PlantError::ControlPeriod { .. })));
+    assert!(matches!(
+        Plant::load(&cfg),
+        Err(PlantError::ControlPeriod { .. })
+    ));
     cfg.control_period = 0.0;
-    assert!(matches!(Plant::load(&cfg), Err(PlantError::ControlPeriod { .. })));
+    assert!(matches!(
+        Plant::load(&cfg),
+        Err(PlantError::ControlPeriod { .. })
+    ));
     let mut cfg = config();
     cfg.initial_qpos = Some(vec![0.0]);
     assert!(matches!(Plant::load(&cfg), Err(PlantError::Config { .. })));
@@ -197,9 +214,18 @@ fn non_finite_or_misshaped_commands_are_errors_and_do_not_step() {
     p.reset(5);
     let before = p.observe();
     for u in [f64::NAN, f64::INFINITY, f64::NEG_INFINITY] {
-        assert!(matches!(p.step(&[u]), Err(PlantError::NonFiniteCommand { index: 0, .. })));
+        assert!(matches!(
+            p.step(&[u]),
+            Err(PlantError::NonFiniteCommand { index: 0, .. })
+        ));
     }
-    assert!(matches!(p.step(&[]), Err(PlantError::ActionLength { expected: 1, got: 0 })));
+    assert!(matches!(
+        p.step(&[]),
+        Err(PlantError::ActionLength {
+            expected: 1,
+            got: 0
+        })
+    ));
     assert_eq!(p.observe(), before, "state unchanged");
     p.step(&[0.0]).expect("steps after a rejected command");
     assert!(p.observe().time > before.time);
@@ -228,3 +254,45 @@ fn pole_is_controllable_with_10_newtons() {
 }
 
 const K: [f64; 4] = [2.0, 120.0, 4.0, 15.0];
+
+#[test]
+fn ball_and_free_joints_are_rejected_as_state_joints() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let path = dir.path().join("ball.xml");
+    std::fs::write(
+        &path,
+        r#"<mujoco><worldbody><body><joint name="b" type="ball"/>
+             <geom type="sphere" size="0.1"/></body></worldbody></mujoco>"#,
+    )
+    .expect("write");
+    let cfg = PlantConfig {
+        model: path,
+        joints: vec!["b".into()],
+        actuators: vec![],
+        points: vec![],
+        control_period: 0.002,
+        keyframe: None,
+        initial_qpos: None,
+        initial_qvel: None,
+        initial_noise: Noise::Uniform(0.0),
+    };
+    let err = Plant::load(&cfg).expect_err("ball joint");
+    assert!(matches!(err, PlantError::UnsupportedJoint { .. }), "{err}");
+    assert!(err.to_string().contains("ball"));
+}
+
+#[test]
+fn step_cost() {
+    let mut p = plant();
+    p.reset(1);
+    let t = std::time::Instant::now();
+    for k in 0..1000 {
+        if p.step(&[if k % 20 < 10 { 10.0 } else { -10.0 }]).is_err() {
+            p.reset(1);
+        }
+    }
+    eprintln!(
+        "cart-pole: {:.1} us per control period",
+        t.elapsed().as_secs_f64() * 1e3
+    );
+}

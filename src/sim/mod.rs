@@ -2,4 +2,6 @@
 
 pub mod plant;
 
-pub use plant::{measure_targets, state_vector, Noise, Observation, Plant, PlantConfig, PlantError};
+pub use plant::{
+    measure_targets, state_vector, Noise, Observation, Plant, PlantConfig, PlantError,
+};

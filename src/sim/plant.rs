@@ -273,7 +273,8 @@ impl Plant {
             }
             let adr = model.actuator_ctrladr()[id] as usize;
             let range = model.actuator_ctrlrange()[adr];
-            if !model.actuator_ctrllimited()[adr] || !(range[0] < range[1]) {
+            let ordered = range[0] < range[1];
+            if !model.actuator_ctrllimited()[adr] || !ordered {
                 return Err(bad(
                     "has no ctrlrange: set ctrlrange (and ctrllimited=\"true\")",
                 ));
@@ -295,8 +296,7 @@ impl Plant {
         let timestep = model.opt().timestep;
         let ratio = cfg.control_period / timestep;
         let substeps = ratio.round();
-        if !(ratio.is_finite() && substeps >= 1.0 && (ratio - substeps).abs() < SUBSTEP_TOLERANCE)
-        {
+        if !(ratio.is_finite() && substeps >= 1.0 && (ratio - substeps).abs() < SUBSTEP_TOLERANCE) {
             return Err(PlantError::ControlPeriod {
                 period: cfg.control_period,
                 timestep,
@@ -451,7 +451,8 @@ impl Plant {
                     });
                 }
             }
-            if !(self.data.time() > t0) {
+            let advanced = self.data.time() > t0;
+            if !advanced {
                 return Err(PlantError::Diverged {
                     time: t0,
                     reason: "MuJoCo reset the simulation".into(),
@@ -461,7 +462,12 @@ impl Plant {
         self.data.forward();
         let finite = self.data.qpos().iter().all(|x| x.is_finite())
             && self.data.qvel().iter().all(|x| x.is_finite())
-            && self.data.site_xpos().iter().flatten().all(|x| x.is_finite());
+            && self
+                .data
+                .site_xpos()
+                .iter()
+                .flatten()
+                .all(|x| x.is_finite());
         if !finite {
             return Err(PlantError::Diverged {
                 time: self.data.time(),
@@ -494,9 +500,7 @@ impl Plant {
                 .iter()
                 .map(|&s| {
                     // [angular; linear] in the world frame (flg_local = 0).
-                    let v = self
-                        .data
-                        .object_velocity(MjtObjBase::mjOBJ_SITE, s, false);
+                    let v = self.data.object_velocity(MjtObjBase::mjOBJ_SITE, s, false);
                     [v[3], v[4], v[5]]
                 })
                 .collect(),
