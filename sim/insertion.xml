@@ -10,8 +10,11 @@
      Link masses 0.8 0.6 0.5 0.4 0.3 0.2 0.15 kg (3.0 kg in all), inertias from the
      capsule geoms. Every arm body has gravcomp="1", so zero torque holds any pose and the
      thesis' torque limits [6 6 6 2 1 1 1] N m only have to move the arm.
-     Joint damping 1.0 1.0 1.0 0.5 0.2 0.2 0.2 N m s/rad, armature 0.05 0.05 0.05 0.03
-     0.01 0.01 0.01 kg m^2 (reflected rotor inertia of geared drives).
+     Joint damping 1.0 1.0 1.0 0.5 0.2 0.2 0.2 N m s/rad, armature 0.3 0.3 0.2 0.2 0.15
+     0.15 0.15 kg m^2: the reflected rotor inertia of geared drives (rotor ~1e-5 kg m^2
+     times gear ratio ~100 squared). It dominates the link inertias and keeps the thesis'
+     20 Hz PD (Kp 10, Kd 3) stable: Kd * 0.05 s / inertia <= 1 on every joint. With a
+     wrist armature of 0.01 that PD chatters between the torque limits.
 
      Block (world-fixed, centre x = 0.40, y = 0): base plate z 0 .. 0.02, four walls z
      0.02 .. 0.07, wall thickness 0.04 m, outer size 0.103 x 0.103 m. The hole is a
@@ -60,25 +63,25 @@
     <geom name="block_wall_ny" class="fixed" type="box" pos="0.40 -0.0315 0.045" size="0.0115 0.02 0.025"/>
 
     <body name="link1" pos="0 0 0.30" gravcomp="1">
-      <joint name="j1" type="hinge" axis="0 0 1" range="-2.9 2.9" damping="1.0" armature="0.05"/>
+      <joint name="j1" type="hinge" axis="0 0 1" range="-2.9 2.9" damping="1.0" armature="0.3"/>
       <geom name="g1" type="capsule" fromto="0 0 0 0 0 0.05" size="0.045" mass="0.8"/>
       <body name="link2" pos="0 0 0.05" gravcomp="1">
-        <joint name="j2" type="hinge" axis="0 1 0" range="-1.0 2.4" damping="1.0" armature="0.05"/>
+        <joint name="j2" type="hinge" axis="0 1 0" range="-1.0 2.4" damping="1.0" armature="0.3"/>
         <geom name="g2" type="capsule" fromto="0 0 0 0 0 0.12" size="0.035" mass="0.6"/>
         <body name="link3" pos="0 0 0.12" gravcomp="1">
-          <joint name="j3" type="hinge" axis="0 0 1" range="-2.9 2.9" damping="1.0" armature="0.05"/>
+          <joint name="j3" type="hinge" axis="0 0 1" range="-2.9 2.9" damping="1.0" armature="0.2"/>
           <geom name="g3" type="capsule" fromto="0 0 0 0 0 0.13" size="0.03" mass="0.5"/>
           <body name="link4" pos="0 0 0.13" gravcomp="1">
-            <joint name="j4" type="hinge" axis="0 1 0" range="-0.3 2.6" damping="0.5" armature="0.03"/>
+            <joint name="j4" type="hinge" axis="0 1 0" range="-0.3 2.6" damping="0.5" armature="0.2"/>
             <geom name="g4" type="capsule" fromto="0 0 0 0 0 0.12" size="0.028" mass="0.4"/>
             <body name="link5" pos="0 0 0.12" gravcomp="1">
-              <joint name="j5" type="hinge" axis="0 0 1" range="-2.9 2.9" damping="0.2" armature="0.01"/>
+              <joint name="j5" type="hinge" axis="0 0 1" range="-2.9 2.9" damping="0.2" armature="0.15"/>
               <geom name="g5" type="capsule" fromto="0 0 0 0 0 0.13" size="0.025" mass="0.3"/>
               <body name="link6" pos="0 0 0.13" gravcomp="1">
-                <joint name="j6" type="hinge" axis="0 1 0" range="-2.0 2.0" damping="0.2" armature="0.01"/>
+                <joint name="j6" type="hinge" axis="0 1 0" range="-2.0 2.0" damping="0.2" armature="0.15"/>
                 <geom name="g6" type="capsule" fromto="0 0 0 0 0 0.04" size="0.022" mass="0.2"/>
                 <body name="link7" pos="0 0 0.04" gravcomp="1">
-                  <joint name="j7" type="hinge" axis="0 0 1" range="-2.9 2.9" damping="0.2" armature="0.01"/>
+                  <joint name="j7" type="hinge" axis="0 0 1" range="-2.9 2.9" damping="0.2" armature="0.15"/>
                   <geom name="flange" type="cylinder" fromto="0 0 0 0 0 0.02" size="0.03" mass="0.1" rgba="0.3 0.3 0.35 1"/>
                   <geom name="peg" type="cylinder" fromto="0 0 0.02 0 0 0.12" size="0.010" mass="0.05" rgba="0.85 0.2 0.2 1"/>
                   <site name="peg_top" pos="0 0 0.02" size="0.004"/>

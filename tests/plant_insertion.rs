@@ -229,12 +229,13 @@ const PASS_THROUGH: f64 = 0.005;
 fn run_checked(
     file: &str,
     names: &[&str],
+    steps: usize,
     mut policy: impl FnMut(usize, &mbmpc::sim::Observation) -> [f64; 7],
 ) -> (f64, mbmpc::sim::Observation) {
     let mut p = plant(file);
     let mut worst: f64 = f64::NEG_INFINITY;
     let mut busy = std::time::Duration::ZERO;
-    for k in 0..100 {
+    for k in 0..steps {
         let u = policy(k, &p.observe());
         let t = Instant::now();
         p.step(&u)
@@ -266,7 +267,7 @@ fn full_torques_never_push_the_peg_through_the_block() {
         ("insertion-obstacle.xml", &names[..]),
     ] {
         // Bang-bang at the full limits toward the inserted pose: straight into the wall.
-        let (pen, o) = run_checked(file, names, |_, o| {
+        let (pen, o) = run_checked(file, names, 100, |_, o| {
             std::array::from_fn(|i| LIMITS[i] * (q_r[i] - o.q[i]).signum())
         });
         eprintln!(
@@ -285,12 +286,12 @@ fn full_torques_never_push_the_peg_through_the_block() {
                 };
                 s * LIMITS[i] * if i % 2 == 0 { 1.0 } else { -1.0 }
             });
-            run_checked(file, names, |_, _| u);
+            run_checked(file, names, 100, |_, _| u);
         }
         // Seeded random bang-bang, switching every 3 steps.
         let mut state = 12345u64;
         let mut u = [0.0; 7];
-        run_checked(file, names, |k, _| {
+        run_checked(file, names, 100, |k, _| {
             if k % 3 == 0 {
                 for (i, ui) in u.iter_mut().enumerate() {
                     state = state
@@ -323,7 +324,7 @@ fn pd_toward_the_inserted_pose_hits_the_block() {
             &names[..]
         };
         let mut min_dist = f64::INFINITY;
-        let (_, o) = run_checked(file, names, |_, o| {
+        let (_, o) = run_checked(file, names, 100, |_, o| {
             min_dist = min_dist.min(dist(&o.points[0], &target_tip));
             std::array::from_fn(|i| 10.0 * (q_r[i] - o.q[i]) - 3.0 * o.qd[i])
         });
@@ -364,4 +365,77 @@ fn noisy_resets_and_contact_rich_runs_are_deterministic() {
         bits
     };
     assert_eq!(run(), run());
+}
+
+/// Elbow-up inverse kinematics of the planar chain (j1 = j3 = j5 = j7 = 0) for a vertical
+/// peg with its tip at (x, 0, z): the geometry documented in sim/insertion.xml.
+fn planar_ik(x: f64, z: f64) -> [f64; 7] {
+    let (l, shoulder_z, wrist_to_tip) = (0.25, 0.35, 0.16);
+    let (dx, dz) = (x, z + wrist_to_tip - shoulder_z);
+    let d = dx.hypot(dz);
+    let phi = dx.atan2(dz);
+    let alpha = (d / (2.0 * l)).acos();
+    let (phi1, phi2) = (phi - alpha, phi + alpha);
+    [
+        0.0,
+        phi1,
+        0.0,
+        phi2 - phi1,
+        0.0,
+        std::f64::consts::PI - phi2,
+        0.0,
+    ]
+}
+
+/// The task is solvable within the torque limits: the same PD (Kp 10, Kd 3) through
+/// waypoints over the wall and down into the hole inserts the peg (in 200 steps, 10 s:
+/// the PD waits at every waypoint; a planner using the full torques is faster), so the
+/// hole's 3 mm clearance and the contact model let a peg in. In the obstacle variant the
+/// waypoints go over the obstacle wall as well.
+#[test]
+fn pd_through_waypoints_over_the_wall_inserts_the_peg() {
+    let (q_r, p_r) = measure_targets(&config("insertion.xml"), "inserted").expect("targets");
+    let ik = planar_ik(p_r[0], p_r[2]);
+    assert!(
+        (0..7).all(|i| (ik[i] - q_r[i]).abs() < 2e-4),
+        "{ik:?} vs {q_r:?}"
+    );
+    for (file, height) in [("insertion.xml", 0.10), ("insertion-obstacle.xml", 0.15)] {
+        // Up, over, then straight down in 1 cm steps (a joint-space PD between two far
+        // poses does not move the tip along a straight line).
+        let mut waypoints = vec![planar_ik(0.28, height), planar_ik(0.40, height)];
+        let mut z = height - 0.01;
+        while z > p_r[2] {
+            waypoints.push(planar_ik(0.40, z));
+            z -= 0.01;
+        }
+        waypoints.push(ik);
+        let mut names = BLOCK.to_vec();
+        names.push("obstacle");
+        let names = if file == "insertion.xml" {
+            &BLOCK[..]
+        } else {
+            &names[..]
+        };
+        let mut w = 0;
+        let mut reached = Vec::new();
+        let (_, o) = run_checked(file, names, 200, |k, o| {
+            let q_w = waypoints[w];
+            let err = (0..7).map(|i| (q_w[i] - o.q[i]).abs()).fold(0.0, f64::max);
+            let speed = o.qd.iter().fold(0.0, |m: f64, v| m.max(v.abs()));
+            if w + 1 < waypoints.len() && err < 0.01 && speed < 0.2 {
+                reached.push(k);
+                w += 1;
+            }
+            let q_w = waypoints[w];
+            std::array::from_fn(|i| 10.0 * (q_w[i] - o.q[i]) - 3.0 * o.qd[i])
+        });
+        let tip = o.points[0];
+        eprintln!(
+            "{file}: waypoint PD: waypoints reached at steps {reached:?}, final tip {tip:.4?}, \
+             {:.1} mm from the target",
+            dist(&tip, &[p_r[0], p_r[1], p_r[2]]) * 1e3
+        );
+        assert!(tip_in_hole(&tip) && tip[2] < 0.03, "not inserted: {tip:?}");
+    }
 }
