@@ -54,6 +54,20 @@ fn config_parses_from_toml_and_rejects_unknown_keys() {
     assert_eq!(cfg.initial_noise, Noise::PerJoint(vec![0.01, 0.02]));
     let cfg = cfg.resolve(&PathBuf::from("/base"));
     assert_eq!(cfg.model, PathBuf::from("/base/cartpole.xml"));
+    let cfg: PlantConfig = toml::from_str(
+        r#"model = "/abs/cartpole.xml"
+           joints = ["slider", "hinge"]
+           actuators = ["slide"]
+           control_period = 0.02
+           initial_noise = 0"#,
+    )
+    .expect("parses an integer noise");
+    assert_eq!(cfg.initial_noise, Noise::Uniform(0.0));
+    assert_eq!(
+        cfg.clone().resolve(&PathBuf::from("/base")),
+        cfg,
+        "absolute stays"
+    );
     let bad = toml::from_str::<PlantConfig>(
         r#"model = "m.xml"
            joints = []
@@ -161,6 +175,7 @@ fn commands_are_clamped_to_ctrlrange() {
 #[test]
 fn unknown_names_are_errors_that_name_them_and_the_file() {
     for (field, name) in [
+        ("joint", "nul\0joint"),
         ("joint", "nope_joint"),
         ("actuator", "nope_act"),
         ("site", "nope_site"),

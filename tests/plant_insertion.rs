@@ -153,6 +153,11 @@ fn dist(a: &[f64; 3], b: &[f64; 3]) -> f64 {
 fn zero_torque_holds_the_start_pose_for_5_s() {
     for file in ["insertion.xml", "insertion-obstacle.xml"] {
         let mut p = plant(file);
+        // Gravity does act (about 4.5 N m on the shoulder); gravcomp cancels it.
+        let g = p.data().qfrc_bias()[1];
+        assert!(g.abs() > 1.0, "gravity torque on j2 {g}");
+        // M qacc = qfrc_passive + qfrc_actuator - qfrc_bias + ...
+        assert!((p.data().qfrc_passive()[1] - g).abs() < 1e-9);
         let o0 = p.observe();
         let t = Instant::now();
         for _ in 0..100 {
@@ -437,5 +442,39 @@ fn pd_through_waypoints_over_the_wall_inserts_the_peg() {
             dist(&tip, &[p_r[0], p_r[1], p_r[2]]) * 1e3
         );
         assert!(tip_in_hole(&tip) && tip[2] < 0.03, "not inserted: {tip:?}");
+    }
+}
+
+/// Gravity compensation holds the arm anywhere, not only at the start pose: random poses
+/// (±0.4 rad about a raised pose, at rest) drift less than 1 mm in 5 s at zero torque.
+#[test]
+fn zero_torque_holds_random_poses() {
+    let mut p = plant("insertion.xml");
+    let raised = planar_ik(0.30, 0.20);
+    let mut state = 99u64;
+    for trial in 0..5 {
+        let q: Vec<f64> = raised
+            .iter()
+            .map(|&x| {
+                state = state
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                x + 0.8 * ((state >> 11) as f64 / (1u64 << 53) as f64 - 0.5)
+            })
+            .collect();
+        p.set_state(&q, &[0.0; 7]).expect("state");
+        let o0 = p.observe();
+        for _ in 0..100 {
+            p.step(&[0.0; 7]).expect("steps");
+        }
+        let o = p.observe();
+        let drift = (0..3)
+            .map(|i| dist(&o.points[i], &o0.points[i]))
+            .fold(0.0, f64::max);
+        eprintln!(
+            "random pose {trial}: zero-torque drift {:.4} mm",
+            drift * 1e3
+        );
+        assert!(drift < 1e-3, "pose {q:?}: drift {drift} m");
     }
 }

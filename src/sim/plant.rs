@@ -192,9 +192,11 @@ fn lookup(
     name: &str,
     path: &Path,
 ) -> Result<usize, PlantError> {
-    model
-        .name_to_id(ty, name)
-        .filter(|_| !name.is_empty() && !name.contains('\0'))
+    // mj_name2id through mujoco-rs panics on a NUL; such a name cannot be in a model.
+    let valid = !name.is_empty() && !name.contains('\0');
+    valid
+        .then(|| model.name_to_id(ty, name))
+        .flatten()
         .ok_or_else(|| PlantError::UnknownName {
             kind,
             name: name.to_string(),
