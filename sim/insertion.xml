@@ -52,6 +52,7 @@
   <worldbody>
     <light pos="0.3 -0.6 1.2" dir="0 0.5 -1" diffuse="0.8 0.8 0.8"/>
     <camera name="side" pos="0.35 -0.9 0.35" xyaxes="1 0 0 0 0.25 1"/>
+    <camera name="overview" pos="0.75 -0.5 0.45" xyaxes="0.81 0.59 0 -0.30 0.41 0.87"/>
     <geom name="table" class="fixed" type="plane" size="1 1 0.01" material="grid" rgba="1 1 1 1"/>
     <geom name="pedestal" type="cylinder" fromto="0 0 0 0 0 0.30" size="0.06" contype="0" conaffinity="0" rgba="0.3 0.3 0.35 1"/>
 

@@ -478,3 +478,10 @@ fn zero_torque_holds_random_poses() {
         assert!(drift < 1e-3, "pose {q:?}: drift {drift} m");
     }
 }
+
+#[test]
+fn a_freshly_loaded_plant_observes_its_nominal_state() {
+    let p = Plant::load(&config("insertion.xml")).expect("loads");
+    let tip = p.observe().points[0];
+    assert!(dist(&tip, &[0.28, 0.0, 0.03]) < 1e-3, "{tip:?}");
+}

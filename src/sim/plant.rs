@@ -221,7 +221,8 @@ fn check_len(field: &'static str, v: &[f64], n: usize) -> Result<(), PlantError>
 }
 
 impl Plant {
-    /// Loads the MJCF of `cfg` and resolves every name.
+    /// Loads the MJCF of `cfg` and resolves every name. The plant starts at the nominal
+    /// state without noise (call [`Plant::reset`] to draw an initial state).
     ///
     /// # Errors
     /// The file does not load; a name is unknown; a state joint is not hinge/slide; an
@@ -345,6 +346,7 @@ impl Plant {
             noise,
         };
         plant.reset_nominal();
+        plant.data.forward();
         Ok(plant)
     }
 
