@@ -1,0 +1,337 @@
+//! The learned dynamics model (thesis 3.3): inputs [x, u] normalised by the data's mean
+//! and standard deviation, an MLP predicting the (optionally normalised) state change, and
+//! s' = s + f(s, u) (eq. 3.6). Also the [`Dynamics`] trait the planners are generic over,
+//! so that tests can plan over analytic models.
+
+use super::mlp::{Mlp, Workspace};
+use super::ModelError;
+
+/// Standard deviations below this are replaced by 1 (the feature is left unscaled), so a
+/// feature that is constant in the data cannot blow up its normalised value.
+pub const STD_FLOOR: f32 = 1e-6;
+
+/// A batched, differentiable one-step model `x' = step(x, u)`.
+///
+/// Rows are row-major: `xs` is n × state_dim, `us` n × action_dim. Callers pass slices of
+/// exactly those lengths (the planners check the dimensions once per plan).
+pub trait Dynamics {
+    /// State dimension s.
+    fn state_dim(&self) -> usize;
+    /// Action dimension m.
+    fn action_dim(&self) -> usize;
+    /// Next states for n rows into `x_next` (n × s). May record what [`Dynamics::vjp`]
+    /// needs in `ws`.
+    fn step(&self, xs: &[f32], us: &[f32], n: usize, x_next: &mut [f32], ws: &mut Workspace);
+    /// Vector-Jacobian product of the step last computed into `ws` with the same `xs`,
+    /// `us`, `n`: given `g_next` = dL/dx' (n × s), writes `gx` = dL/dx (n × s) and `gu` =
+    /// dL/du (n × m).
+    #[allow(clippy::too_many_arguments)]
+    fn vjp(
+        &self,
+        xs: &[f32],
+        us: &[f32],
+        n: usize,
+        g_next: &[f32],
+        gx: &mut [f32],
+        gu: &mut [f32],
+        ws: &mut Workspace,
+    );
+}
+
+/// Per-feature affine normalisation `z = (v - mean) / std`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Normalizer {
+    /// Per-feature mean.
+    pub mean: Vec<f32>,
+    /// Per-feature standard deviation, already floored (see [`STD_FLOOR`]).
+    pub std: Vec<f32>,
+}
+
+impl Normalizer {
+    /// Mean and (population) standard deviation of each column of `rows` (n × dim),
+    /// accumulated in f64; a standard deviation below [`STD_FLOOR`] becomes 1.
+    pub fn fit(rows: &[f32], dim: usize) -> Normalizer {
+        let n = rows.len().checked_div(dim).unwrap_or(0);
+        let mut mean = vec![0f64; dim];
+        let mut sq = vec![0f64; dim];
+        for row in rows.chunks_exact(dim.max(1)).take(n) {
+            for (j, &v) in row.iter().enumerate() {
+                mean[j] += f64::from(v);
+            }
+        }
+        let nf = (n.max(1)) as f64;
+        for m in &mut mean {
+            *m /= nf;
+        }
+        for row in rows.chunks_exact(dim.max(1)).take(n) {
+            for (j, &v) in row.iter().enumerate() {
+                let d = f64::from(v) - mean[j];
+                sq[j] += d * d;
+            }
+        }
+        let std = sq
+            .iter()
+            .map(|s| {
+                let sd = (s / nf).sqrt() as f32;
+                if sd.is_finite() && sd >= STD_FLOOR {
+                    sd
+                } else {
+                    1.0
+                }
+            })
+            .collect();
+        Normalizer {
+            mean: mean.iter().map(|&m| m as f32).collect(),
+            std,
+        }
+    }
+
+    /// The identity normalisation (mean 0, std 1).
+    pub fn identity(dim: usize) -> Normalizer {
+        Normalizer {
+            mean: vec![0.0; dim],
+            std: vec![1.0; dim],
+        }
+    }
+
+    /// Number of features.
+    pub fn dim(&self) -> usize {
+        self.mean.len()
+    }
+}
+
+/// The learned model: normalise [x, u], MLP, de-normalise the predicted change, add to x.
+#[derive(Clone, Debug, PartialEq)]
+pub struct DynamicsModel {
+    pub(crate) state_dim: usize,
+    pub(crate) action_dim: usize,
+    /// Normalisation of the MLP input [x, u] (dimension s + m).
+    pub input_norm: Normalizer,
+    /// Normalisation of the state change x' − x that the MLP is trained on (dimension s);
+    /// the identity when output normalisation is off.
+    pub output_norm: Normalizer,
+    /// The network: s + m inputs, s outputs.
+    pub mlp: Mlp,
+}
+
+impl DynamicsModel {
+    /// Assembles a model, checking that the parts agree on the dimensions and are finite.
+    pub fn new(
+        state_dim: usize,
+        action_dim: usize,
+        input_norm: Normalizer,
+        output_norm: Normalizer,
+        mlp: Mlp,
+    ) -> Result<DynamicsModel, ModelError> {
+        let model = DynamicsModel {
+            state_dim,
+            action_dim,
+            input_norm,
+            output_norm,
+            mlp,
+        };
+        model.check_consistent()?;
+        Ok(model)
+    }
+
+    /// State dimension s.
+    pub fn state_dim(&self) -> usize {
+        self.state_dim
+    }
+
+    /// Action dimension m.
+    pub fn action_dim(&self) -> usize {
+        self.action_dim
+    }
+
+    /// Hidden layer widths.
+    pub fn hidden(&self) -> Vec<usize> {
+        let s = self.mlp.sizes();
+        s[1..s.len().saturating_sub(1)].to_vec()
+    }
+
+    /// Internal consistency: layer chain, dimensions, finite values, positive stds.
+    pub(crate) fn check_consistent(&self) -> Result<(), ModelError> {
+        let (s, m) = (self.state_dim, self.action_dim);
+        let bad = |msg: String| Err(ModelError::Invalid(msg));
+        if s == 0 {
+            return bad("state dimension is 0".into());
+        }
+        if self.mlp.layers.is_empty() {
+            return bad("network has no layers".into());
+        }
+        for (i, l) in self.mlp.layers.iter().enumerate() {
+            if l.weights.len() != l.inputs * l.outputs || l.bias.len() != l.outputs {
+                return bad(format!(
+                    "layer {i}: {} weights and {} biases for a {}×{} layer",
+                    l.weights.len(),
+                    l.bias.len(),
+                    l.inputs,
+                    l.outputs
+                ));
+            }
+            if i > 0 && self.mlp.layers[i - 1].outputs != l.inputs {
+                return bad(format!(
+                    "layer {i} takes {} inputs but layer {} gives {}",
+                    l.inputs,
+                    i - 1,
+                    self.mlp.layers[i - 1].outputs
+                ));
+            }
+        }
+        if self.mlp.input_dim() != s + m || self.mlp.output_dim() != s {
+            return bad(format!(
+                "network is {}→{} but state/action dims {s}/{m} need {}→{s}",
+                self.mlp.input_dim(),
+                self.mlp.output_dim(),
+                s + m
+            ));
+        }
+        for (name, norm, dim) in [
+            ("input", &self.input_norm, s + m),
+            ("output", &self.output_norm, s),
+        ] {
+            if norm.mean.len() != dim || norm.std.len() != dim {
+                return bad(format!(
+                    "{name} normalisation has {}/{} mean/std values, expected {dim}",
+                    norm.mean.len(),
+                    norm.std.len()
+                ));
+            }
+            if !norm.mean.iter().all(|v| v.is_finite())
+                || !norm.std.iter().all(|v| v.is_finite() && *v > 0.0)
+            {
+                return bad(format!(
+                    "{name} normalisation has a non-finite mean or a non-positive std"
+                ));
+            }
+        }
+        if !self.mlp.is_finite() {
+            return bad("network has non-finite weights or biases".into());
+        }
+        Ok(())
+    }
+
+    /// Checks that this model fits a task with the given dimensions.
+    pub fn validate(&self, state_dim: usize, action_dim: usize) -> Result<(), ModelError> {
+        if self.state_dim != state_dim || self.action_dim != action_dim {
+            return Err(ModelError::ShapeMismatch {
+                model_state: self.state_dim,
+                model_action: self.action_dim,
+                state: state_dim,
+                action: action_dim,
+            });
+        }
+        self.check_consistent()
+    }
+
+    /// Fills the network input for n rows: ([x, u] − mean) / std.
+    fn fill_input(&self, xs: &[f32], us: &[f32], n: usize, ws: &mut Workspace) {
+        let (s, m) = (self.state_dim, self.action_dim);
+        let input = self.mlp.input_buffer(n, ws);
+        let (mean, std) = (&self.input_norm.mean, &self.input_norm.std);
+        for i in 0..n {
+            let row = &mut input[i * (s + m)..(i + 1) * (s + m)];
+            for j in 0..s {
+                row[j] = (xs[i * s + j] - mean[j]) / std[j];
+            }
+            for j in 0..m {
+                row[s + j] = (us[i * m + j] - mean[s + j]) / std[s + j];
+            }
+        }
+    }
+
+    /// Predicted next states x' = x + f(x, u) (eq. 3.6) for n rows, into `out_next`
+    /// (n × s). Checks the slice lengths.
+    pub fn predict_batch(
+        &self,
+        xs: &[f32],
+        us: &[f32],
+        n: usize,
+        out_next: &mut [f32],
+        ws: &mut Workspace,
+    ) -> Result<(), ModelError> {
+        let (s, m) = (self.state_dim, self.action_dim);
+        if xs.len() != n * s || us.len() != n * m || out_next.len() != n * s {
+            return Err(ModelError::BatchShape {
+                n,
+                xs: xs.len(),
+                us: us.len(),
+                out: out_next.len(),
+                state_dim: s,
+                action_dim: m,
+            });
+        }
+        self.step_unchecked(xs, us, n, out_next, ws);
+        Ok(())
+    }
+
+    fn step_unchecked(
+        &self,
+        xs: &[f32],
+        us: &[f32],
+        n: usize,
+        out_next: &mut [f32],
+        ws: &mut Workspace,
+    ) {
+        let s = self.state_dim;
+        self.fill_input(xs, us, n, ws);
+        let delta = self.mlp.forward_in_place(n, ws);
+        let (mean, std) = (&self.output_norm.mean, &self.output_norm.std);
+        for ((out, x), d) in out_next
+            .chunks_exact_mut(s)
+            .zip(xs.chunks_exact(s))
+            .zip(delta.chunks_exact(s))
+        {
+            for j in 0..s {
+                out[j] = x[j] + d[j] * std[j] + mean[j];
+            }
+        }
+    }
+}
+
+impl Dynamics for DynamicsModel {
+    fn state_dim(&self) -> usize {
+        self.state_dim
+    }
+
+    fn action_dim(&self) -> usize {
+        self.action_dim
+    }
+
+    fn step(&self, xs: &[f32], us: &[f32], n: usize, x_next: &mut [f32], ws: &mut Workspace) {
+        self.step_unchecked(xs, us, n, x_next, ws);
+    }
+
+    fn vjp(
+        &self,
+        _xs: &[f32],
+        _us: &[f32],
+        n: usize,
+        g_next: &[f32],
+        gx: &mut [f32],
+        gu: &mut [f32],
+        ws: &mut Workspace,
+    ) {
+        let (s, m) = (self.state_dim, self.action_dim);
+        // d/d(network output) = g_next · out_std.
+        let mut g_out = std::mem::take(&mut ws.scratch);
+        g_out.clear();
+        for row in g_next.chunks_exact(s).take(n) {
+            g_out.extend(row.iter().zip(&self.output_norm.std).map(|(g, sd)| g * sd));
+        }
+        self.mlp.backward(ws, &g_out, None, true);
+        ws.scratch = g_out;
+        let gin = self.mlp.grad_input(ws);
+        let std = &self.input_norm.std;
+        for i in 0..n {
+            let row = &gin[i * (s + m)..(i + 1) * (s + m)];
+            for j in 0..s {
+                gx[i * s + j] = g_next[i * s + j] + row[j] / std[j];
+            }
+            for j in 0..m {
+                gu[i * m + j] = row[s + j] / std[s + j];
+            }
+        }
+    }
+}

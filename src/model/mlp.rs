@@ -1,0 +1,356 @@
+//! A multilayer perceptron on plain row-major `f32` slices: ReLU hidden layers, a linear
+//! output layer, batched forward and backward passes over n rows through
+//! `matrixmultiply::sgemm` (thesis 3.3). Backward gives both the weight gradients (for
+//! training) and the vector-Jacobian product with respect to the inputs (for the gradient
+//! planner, thesis 3.4).
+
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+
+/// How initial weights are drawn (biases start at zero).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum WeightInit {
+    /// Glorot/Xavier uniform, U(±sqrt(6 / (fan_in + fan_out))): TensorFlow's default,
+    /// which the thesis and Nagabandi et al. used.
+    #[default]
+    GlorotUniform,
+    /// He/Kaiming uniform, U(±sqrt(6 / fan_in)), made for ReLU layers.
+    HeUniform,
+}
+
+/// One dense layer: `out = in · weights + bias`, weights `inputs × outputs` row-major.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Layer {
+    /// Input width.
+    pub inputs: usize,
+    /// Output width.
+    pub outputs: usize,
+    /// Weights, `inputs × outputs`, row-major.
+    pub weights: Vec<f32>,
+    /// Bias, `outputs`.
+    pub bias: Vec<f32>,
+}
+
+/// The MLP: layers in order; every layer but the last is followed by a ReLU.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Mlp {
+    /// The dense layers, input to output.
+    pub layers: Vec<Layer>,
+}
+
+/// Gradients of a loss with respect to every weight and bias, shaped like the [`Mlp`].
+#[derive(Clone, Debug, PartialEq)]
+pub struct MlpGrads {
+    /// Per layer: d loss / d weights (`inputs × outputs`).
+    pub weights: Vec<Vec<f32>>,
+    /// Per layer: d loss / d bias.
+    pub bias: Vec<Vec<f32>>,
+}
+
+/// Scratch buffers of one forward/backward pass, reused across calls so that the hot
+/// loops do not allocate. After a forward pass it holds the activations that a backward
+/// pass over the same rows needs, so keep one workspace per recorded pass.
+#[derive(Clone, Debug, Default)]
+pub struct Workspace {
+    /// `acts[0]` is the input (n × in); `acts[l + 1]` the output of layer l (after ReLU
+    /// for hidden layers).
+    pub(crate) acts: Vec<Vec<f32>>,
+    pub(crate) delta: Vec<f32>,
+    pub(crate) delta_prev: Vec<f32>,
+    /// d loss / d input of the last backward pass (n × in).
+    pub(crate) grad_input: Vec<f32>,
+    /// Free scratch for callers of the MLP (e.g. the de-normalised output gradient).
+    pub(crate) scratch: Vec<f32>,
+    /// Row count of the last forward pass.
+    pub(crate) rows: usize,
+}
+
+impl Workspace {
+    /// An empty workspace; buffers grow on first use.
+    pub fn new() -> Workspace {
+        Workspace::default()
+    }
+}
+
+/// `c = a · b + beta · c` with explicit strides: m × k times k × n.
+///
+/// Bounds are checked here (cheaply, once per call) because `sgemm` takes raw pointers.
+#[allow(clippy::too_many_arguments)]
+fn gemm(
+    m: usize,
+    k: usize,
+    n: usize,
+    a: &[f32],
+    (rsa, csa): (usize, usize),
+    b: &[f32],
+    (rsb, csb): (usize, usize),
+    beta: f32,
+    c: &mut [f32],
+    rsc: usize,
+) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    let last = |rows: usize, cols: usize, rs: usize, cs: usize| (rows - 1) * rs + (cols - 1) * cs;
+    // Invariants of this module's callers; a failure is a bug, never data-dependent.
+    assert!(k == 0 || (a.len() > last(m, k, rsa, csa) && b.len() > last(k, n, rsb, csb)));
+    assert!(c.len() > last(m, n, rsc, 1));
+    // SAFETY: the asserts above keep every element sgemm touches inside the slices.
+    unsafe {
+        matrixmultiply::sgemm(
+            m,
+            k,
+            n,
+            1.0,
+            a.as_ptr(),
+            rsa as isize,
+            csa as isize,
+            b.as_ptr(),
+            rsb as isize,
+            csb as isize,
+            beta,
+            c.as_mut_ptr(),
+            rsc as isize,
+            1,
+        );
+    }
+}
+
+fn resize(v: &mut Vec<f32>, len: usize) {
+    if v.len() != len {
+        v.resize(len, 0.0);
+    }
+}
+
+impl Mlp {
+    /// An MLP with the given layer widths (`[in, hidden.., out]`, at least two), all
+    /// weights and biases zero.
+    pub fn zeros(sizes: &[usize]) -> Mlp {
+        let layers = sizes
+            .windows(2)
+            .map(|w| Layer {
+                inputs: w[0],
+                outputs: w[1],
+                weights: vec![0.0; w[0] * w[1]],
+                bias: vec![0.0; w[1]],
+            })
+            .collect();
+        Mlp { layers }
+    }
+
+    /// An MLP with weights drawn by `init` from `rng` and zero biases.
+    pub fn init<R: Rng>(sizes: &[usize], init: WeightInit, rng: &mut R) -> Mlp {
+        let mut mlp = Mlp::zeros(sizes);
+        for layer in &mut mlp.layers {
+            let (fan_in, fan_out) = (layer.inputs as f32, layer.outputs as f32);
+            let limit = match init {
+                WeightInit::GlorotUniform => (6.0 / (fan_in + fan_out)).sqrt(),
+                WeightInit::HeUniform => (6.0 / fan_in).sqrt(),
+            };
+            for w in &mut layer.weights {
+                *w = rng.gen_range(-limit..=limit);
+            }
+        }
+        mlp
+    }
+
+    /// Layer widths `[in, hidden.., out]`.
+    pub fn sizes(&self) -> Vec<usize> {
+        let mut s: Vec<usize> = self.layers.iter().map(|l| l.inputs).collect();
+        s.push(self.output_dim());
+        s
+    }
+
+    /// Input width.
+    pub fn input_dim(&self) -> usize {
+        self.layers.first().map_or(0, |l| l.inputs)
+    }
+
+    /// Output width.
+    pub fn output_dim(&self) -> usize {
+        self.layers.last().map_or(0, |l| l.outputs)
+    }
+
+    /// Total number of weights and biases.
+    pub fn param_count(&self) -> usize {
+        self.layers
+            .iter()
+            .map(|l| l.weights.len() + l.bias.len())
+            .sum()
+    }
+
+    /// Zero gradients shaped like this MLP.
+    pub fn zero_grads(&self) -> MlpGrads {
+        MlpGrads {
+            weights: self
+                .layers
+                .iter()
+                .map(|l| vec![0.0; l.weights.len()])
+                .collect(),
+            bias: self.layers.iter().map(|l| vec![0.0; l.bias.len()]).collect(),
+        }
+    }
+
+    /// Prepares `ws` for `n` rows and returns the input buffer (n × in) to fill before
+    /// [`Mlp::forward_in_place`].
+    pub fn input_buffer<'w>(&self, n: usize, ws: &'w mut Workspace) -> &'w mut [f32] {
+        let layers = self.layers.len();
+        if ws.acts.len() != layers + 1 {
+            ws.acts.resize(layers + 1, Vec::new());
+        }
+        resize(&mut ws.acts[0], n * self.input_dim());
+        &mut ws.acts[0]
+    }
+
+    /// Forward pass over `n` rows whose input is already in `ws` (see
+    /// [`Mlp::input_buffer`]); returns the output (n × out). Keeps the activations in
+    /// `ws` for a backward pass.
+    pub fn forward_in_place<'w>(&self, n: usize, ws: &'w mut Workspace) -> &'w [f32] {
+        ws.rows = n;
+        for (l, layer) in self.layers.iter().enumerate() {
+            let (done, rest) = ws.acts.split_at_mut(l + 1);
+            let input = &done[l];
+            let out = &mut rest[0];
+            resize(out, n * layer.outputs);
+            for row in out.chunks_exact_mut(layer.outputs) {
+                row.copy_from_slice(&layer.bias);
+            }
+            gemm(
+                n,
+                layer.inputs,
+                layer.outputs,
+                input,
+                (layer.inputs, 1),
+                &layer.weights,
+                (layer.outputs, 1),
+                1.0,
+                out,
+                layer.outputs,
+            );
+            if l + 1 < self.layers.len() {
+                for v in out.iter_mut() {
+                    *v = v.max(0.0);
+                }
+            }
+        }
+        &ws.acts[self.layers.len()]
+    }
+
+    /// Forward pass over `n` rows of `input` (n × in, row-major); returns the output
+    /// (n × out) held in `ws`.
+    pub fn forward<'w>(&self, input: &[f32], n: usize, ws: &'w mut Workspace) -> &'w [f32] {
+        self.input_buffer(n, ws).copy_from_slice(input);
+        self.forward_in_place(n, ws)
+    }
+
+    /// Backward pass for the forward pass recorded in `ws`, given `grad_out` = d loss /
+    /// d output (n × out). Adds the weight gradients into `grads` when given (so zero it
+    /// first), and when `want_input` is true leaves d loss / d input (n × in) in `ws`
+    /// (read it with [`Mlp::grad_input`]).
+    pub fn backward(
+        &self,
+        ws: &mut Workspace,
+        grad_out: &[f32],
+        mut grads: Option<&mut MlpGrads>,
+        want_input: bool,
+    ) {
+        let n = ws.rows;
+        let layers = self.layers.len();
+        ws.delta.clear();
+        ws.delta.extend_from_slice(grad_out);
+        for l in (0..layers).rev() {
+            let layer = &self.layers[l];
+            let input = &ws.acts[l];
+            if let Some(g) = grads.as_deref_mut() {
+                // dW += inputᵀ · delta
+                gemm(
+                    layer.inputs,
+                    n,
+                    layer.outputs,
+                    input,
+                    (1, layer.inputs),
+                    &ws.delta,
+                    (layer.outputs, 1),
+                    1.0,
+                    &mut g.weights[l],
+                    layer.outputs,
+                );
+                for row in ws.delta.chunks_exact(layer.outputs) {
+                    for (gb, d) in g.bias[l].iter_mut().zip(row) {
+                        *gb += d;
+                    }
+                }
+            }
+            if l == 0 && !want_input {
+                break;
+            }
+            // delta_prev = delta · Wᵀ, then through the ReLU of the previous layer.
+            resize(&mut ws.delta_prev, n * layer.inputs);
+            gemm(
+                n,
+                layer.outputs,
+                layer.inputs,
+                &ws.delta,
+                (layer.outputs, 1),
+                &layer.weights,
+                (1, layer.outputs),
+                0.0,
+                &mut ws.delta_prev,
+                layer.inputs,
+            );
+            if l > 0 {
+                for (d, a) in ws.delta_prev.iter_mut().zip(input) {
+                    if *a <= 0.0 {
+                        *d = 0.0;
+                    }
+                }
+            }
+            std::mem::swap(&mut ws.delta, &mut ws.delta_prev);
+        }
+        if want_input {
+            std::mem::swap(&mut ws.grad_input, &mut ws.delta);
+        }
+    }
+
+    /// d loss / d input (n × in) from the last [`Mlp::backward`] with `want_input`.
+    pub fn grad_input<'w>(&self, ws: &'w Workspace) -> &'w [f32] {
+        &ws.grad_input
+    }
+
+    /// Every parameter tensor in a fixed order (w0, b0, w1, b1, ...), for optimisers.
+    pub fn params_mut(&mut self) -> Vec<&mut Vec<f32>> {
+        let mut out = Vec::with_capacity(2 * self.layers.len());
+        for l in &mut self.layers {
+            out.push(&mut l.weights);
+            out.push(&mut l.bias);
+        }
+        out
+    }
+
+    /// True when every weight and bias is finite.
+    pub fn is_finite(&self) -> bool {
+        self.layers
+            .iter()
+            .all(|l| l.weights.iter().chain(&l.bias).all(|v| v.is_finite()))
+    }
+}
+
+impl MlpGrads {
+    /// Sets every gradient to zero.
+    pub fn zero(&mut self) {
+        for v in self.weights.iter_mut().chain(self.bias.iter_mut()) {
+            v.fill(0.0);
+        }
+    }
+
+    /// Every gradient tensor in the order of [`Mlp::params_mut`].
+    pub fn tensors(&self) -> Vec<&Vec<f32>> {
+        let mut out = Vec::with_capacity(2 * self.weights.len());
+        for (w, b) in self.weights.iter().zip(&self.bias) {
+            out.push(w);
+            out.push(b);
+        }
+        out
+    }
+}

@@ -1,0 +1,238 @@
+//! The cross-entropy method (thesis Algorithm 4, after Chua et al. 2018's code): a
+//! diagonal Gaussian over the H × m action sequence; each iteration draws K sequences
+//! (clipped to the bounds), rolls them out in one batch per step, and refits the mean and
+//! variance to the `elites` cheapest. The returned action is the first step of the final
+//! mean.
+//!
+//! Warm start (as in Chua et al.'s `MPC` optimiser): each call starts from the previous
+//! call's final mean shifted one step earlier, the last step filled with the initial mean;
+//! the variance restarts from the initial variance at every call, so the search width does
+//! not collapse across steps. [`Planner::reset`] restarts the mean from the initial mean.
+
+use rand::SeedableRng;
+use rand_distr::{Distribution, StandardNormal};
+use rand_pcg::Pcg64Mcg;
+
+use super::{argmin_finite, check_dims, Bounds, Dynamics, Fallback, PerDim, Plan, PlanError, Planner, Rollout};
+use crate::cost::Cost;
+
+/// CEM settings (see [`super::PlannerConfig::Cem`] for their meaning and defaults).
+#[derive(Clone, Debug, PartialEq)]
+pub struct CemParams {
+    /// Horizon H.
+    pub horizon: usize,
+    /// Samples K per iteration.
+    pub samples: usize,
+    /// Elites per refit.
+    pub elites: usize,
+    /// Iterations.
+    pub iterations: usize,
+    /// Initial mean per action dimension.
+    pub init_mean: PerDim,
+    /// Initial variance per action dimension.
+    pub init_var: PerDim,
+    /// Refit smoothing in [0, 1).
+    pub alpha: f32,
+}
+
+/// The CEM planner.
+#[derive(Debug)]
+pub struct Cem {
+    bounds: Bounds,
+    horizon: usize,
+    samples: usize,
+    elites: usize,
+    iterations: usize,
+    alpha: f32,
+    init_mean: Vec<f32>,
+    init_var: Vec<f32>,
+    rng: Pcg64Mcg,
+    /// Current mean, H × m; after a plan, its solution.
+    mean: Vec<f32>,
+    var: Vec<f32>,
+    /// Whether `mean` holds a previous solution to shift.
+    warm: bool,
+    seqs: Vec<f32>,
+    costs: Vec<f32>,
+    order: Vec<usize>,
+    rollout: Rollout,
+    one_cost: Vec<f32>,
+}
+
+impl Cem {
+    /// A CEM planner for the bounds.
+    pub fn new(bounds: Bounds, p: CemParams, seed: u64) -> Result<Cem, PlanError> {
+        let m = bounds.dim();
+        if p.horizon == 0 || p.samples == 0 || p.elites == 0 {
+            return Err(PlanError::Config(
+                "cem: horizon, samples and elites must be at least 1".into(),
+            ));
+        }
+        if p.elites > p.samples {
+            return Err(PlanError::Config(format!(
+                "cem: elites ({}) must not exceed samples ({})",
+                p.elites, p.samples
+            )));
+        }
+        if !(0.0..1.0).contains(&p.alpha) {
+            return Err(PlanError::Config("cem: alpha must be in [0, 1)".into()));
+        }
+        let init_mean = p.init_mean.expand(m, "cem init_mean")?;
+        let init_var = p.init_var.expand(m, "cem init_var")?;
+        if init_var.iter().any(|v| *v < 0.0) {
+            return Err(PlanError::Config("cem: init_var must be >= 0".into()));
+        }
+        let mut init_mean_clamped = init_mean;
+        bounds.clamp_rows(&mut init_mean_clamped);
+        let h = p.horizon;
+        let mut cem = Cem {
+            horizon: h,
+            samples: p.samples,
+            elites: p.elites,
+            iterations: p.iterations,
+            alpha: p.alpha,
+            init_mean: init_mean_clamped,
+            init_var,
+            rng: Pcg64Mcg::seed_from_u64(seed),
+            mean: vec![0.0; h * m],
+            var: vec![0.0; h * m],
+            warm: false,
+            seqs: vec![0.0; h * p.samples * m],
+            costs: vec![0.0; p.samples],
+            order: (0..p.samples).collect(),
+            rollout: Rollout::default(),
+            one_cost: vec![0.0; 1],
+            bounds,
+        };
+        cem.reset();
+        Ok(cem)
+    }
+
+    /// The mean sequence (H × m): after a plan, the solution it took its action from.
+    pub fn mean(&self) -> &[f32] {
+        &self.mean
+    }
+
+    /// The mean the next plan will start from: the solution shifted one step (the last
+    /// step the initial mean), or the initial mean after [`Planner::reset`].
+    pub fn warm_start_mean(&self) -> Vec<f32> {
+        let m = self.bounds.dim();
+        if !self.warm {
+            return self.init_mean.repeat(self.horizon);
+        }
+        let mut out = self.mean[m..].to_vec();
+        out.extend_from_slice(&self.init_mean);
+        out
+    }
+}
+
+impl Planner for Cem {
+    fn reset(&mut self) {
+        self.mean = self.init_mean.repeat(self.horizon);
+        self.warm = false;
+    }
+
+    fn reseed(&mut self, seed: u64) {
+        self.rng = Pcg64Mcg::seed_from_u64(seed);
+    }
+
+    fn plan(&mut self, model: &dyn Dynamics, cost: &Cost, x0: &[f32]) -> Result<Plan, PlanError> {
+        check_dims(model, cost, &self.bounds, x0)?;
+        if !x0.iter().all(|v| v.is_finite()) {
+            return Ok(self.bounds.fallback(Fallback::NonFiniteState));
+        }
+        let (m, h, k, e) = (self.bounds.dim(), self.horizon, self.samples, self.elites);
+        if self.warm {
+            self.mean.copy_within(m.., 0);
+            self.mean[(h - 1) * m..].copy_from_slice(&self.init_mean);
+        }
+        for t in 0..h {
+            self.var[t * m..(t + 1) * m].copy_from_slice(&self.init_var);
+        }
+        let mut best: Option<(f32, usize)> = None;
+        for _ in 0..self.iterations {
+            // Sample: u = mean + sqrt(var) · N(0, 1), clipped to the bounds.
+            for t in 0..h {
+                for j in 0..k {
+                    let row = &mut self.seqs[(t * k + j) * m..(t * k + j + 1) * m];
+                    for (d, u) in row.iter_mut().enumerate() {
+                        let z: f32 = StandardNormal.sample(&mut self.rng);
+                        *u = self.mean[t * m + d] + self.var[t * m + d].sqrt() * z;
+                    }
+                }
+            }
+            self.bounds.clamp_rows(&mut self.seqs);
+            self.rollout
+                .costs(model, cost, x0, &self.seqs, k, h, m, &mut self.costs);
+            let Some(j) = argmin_finite(&self.costs) else {
+                best = None;
+                break;
+            };
+            best = Some((self.costs[j], j));
+            // Elites: the e cheapest (infinite costs sort last).
+            let costs = &self.costs;
+            self.order.clear();
+            self.order.extend(0..k);
+            if e < k {
+                self.order
+                    .select_nth_unstable_by(e - 1, |a, b| costs[*a].total_cmp(&costs[*b]));
+            }
+            let elites = &self.order[..e];
+            let n_finite = elites.iter().filter(|&&i| costs[i].is_finite()).count();
+            if n_finite == 0 {
+                break;
+            }
+            let inv = 1.0 / n_finite as f32;
+            for t in 0..h {
+                for d in 0..m {
+                    let at = |i: usize| self.seqs[(t * k + i) * m + d];
+                    let finite = elites.iter().filter(|&&i| costs[i].is_finite());
+                    let mu = finite.clone().map(|&i| at(i)).sum::<f32>() * inv;
+                    let var = finite
+                        .map(|&i| {
+                            let dv = at(i) - mu;
+                            dv * dv
+                        })
+                        .sum::<f32>()
+                        * inv;
+                    let a = self.alpha;
+                    self.mean[t * m + d] = a * self.mean[t * m + d] + (1.0 - a) * mu;
+                    self.var[t * m + d] = a * self.var[t * m + d] + (1.0 - a) * var;
+                }
+            }
+        }
+        self.bounds.clamp_rows(&mut self.mean);
+        // Score the mean itself: its cost is the plan's predicted cost.
+        self.rollout
+            .costs(model, cost, x0, &self.mean, 1, h, m, &mut self.one_cost);
+        self.warm = true;
+        let mean_cost = self.one_cost[0];
+        if mean_cost.is_finite() {
+            return Ok(Plan {
+                action: self.mean[..m].to_vec(),
+                predicted_cost: mean_cost,
+                fallback: None,
+            });
+        }
+        match best {
+            // The mean is not finite but the last iteration's best sample was: use it.
+            Some((c, j)) if self.iterations > 0 => Ok(Plan {
+                action: self.seqs[j * m..(j + 1) * m].to_vec(),
+                predicted_cost: c,
+                fallback: None,
+            }),
+            _ => {
+                self.reset();
+                Ok(self.bounds.fallback(Fallback::NonFiniteCost))
+            }
+        }
+    }
+
+    fn horizon(&self) -> usize {
+        self.horizon
+    }
+
+    fn kind(&self) -> &'static str {
+        "cem"
+    }
+}

@@ -1,0 +1,216 @@
+//! Gradient descent on the action sequence (thesis Algorithm 2): `n_steps` updates
+//! `u ← proj(u − γ · dV/du)`, the gradient by backpropagation through the model rollout
+//! and the cost (reverse mode: one forward pass recording each step, one backward pass of
+//! vector-Jacobian products). The sequence starts at zero at the start of an episode and
+//! from the previous solution shifted one step after (last step zero); after every step it
+//! is projected onto the action bounds (the thesis leaves its gradient planner
+//! unconstrained and relies on the input penalty; projection keeps the same update inside
+//! the bounds).
+
+use super::{check_dims, Bounds, Dynamics, Fallback, Plan, PlanError, Planner};
+use crate::cost::Cost;
+use crate::model::Workspace;
+
+/// The gradient-descent planner over one action sequence.
+#[derive(Debug)]
+pub struct GradientDescent {
+    bounds: Bounds,
+    horizon: usize,
+    steps: usize,
+    learning_rate: f32,
+    /// The action sequence, H × m.
+    us: Vec<f32>,
+    warm: bool,
+    grad: Vec<f32>,
+    /// States x_0..x_H, (H + 1) × s.
+    xs: Vec<f32>,
+    /// One recorded model pass per step.
+    ws: Vec<Workspace>,
+    lambda: Vec<f32>,
+    gx: Vec<f32>,
+    gu: Vec<f32>,
+    cgx: Vec<f32>,
+    cgu: Vec<f32>,
+    stage: Vec<f32>,
+}
+
+impl GradientDescent {
+    /// A planner with horizon H, `steps` gradient steps and learning rate γ.
+    pub fn new(
+        bounds: Bounds,
+        horizon: usize,
+        steps: usize,
+        learning_rate: f32,
+    ) -> Result<GradientDescent, PlanError> {
+        if horizon == 0 {
+            return Err(PlanError::Config("gradient: horizon must be at least 1".into()));
+        }
+        if !(learning_rate.is_finite() && learning_rate >= 0.0) {
+            return Err(PlanError::Config(
+                "gradient: learning_rate must be finite and >= 0".into(),
+            ));
+        }
+        let m = bounds.dim();
+        let mut g = GradientDescent {
+            horizon,
+            steps,
+            learning_rate,
+            us: vec![0.0; horizon * m],
+            warm: false,
+            grad: vec![0.0; horizon * m],
+            xs: Vec::new(),
+            ws: (0..horizon).map(|_| Workspace::new()).collect(),
+            lambda: Vec::new(),
+            gx: Vec::new(),
+            gu: vec![0.0; m],
+            cgx: Vec::new(),
+            cgu: vec![0.0; m],
+            stage: vec![0.0; 1],
+            bounds,
+        };
+        g.reset();
+        Ok(g)
+    }
+
+    /// The current action sequence (H × m): after a plan, its solution.
+    pub fn solution(&self) -> &[f32] {
+        &self.us
+    }
+
+    /// V(us) from x0 (eq. 3.8) and, into `grad` (H × m), dV/dus by backpropagation
+    /// through the rollout. `us` need not be within the bounds. Non-finite results are
+    /// returned as they are.
+    pub fn value_and_gradient(
+        &mut self,
+        model: &dyn Dynamics,
+        cost: &Cost,
+        x0: &[f32],
+        us: &[f32],
+        grad: &mut [f32],
+    ) -> Result<f32, PlanError> {
+        check_dims(model, cost, &self.bounds, x0)?;
+        let hm = self.horizon * self.bounds.dim();
+        for (what, got) in [("action sequence", us.len()), ("gradient", grad.len())] {
+            if got != hm {
+                return Err(PlanError::Dimension {
+                    what,
+                    got,
+                    expected: hm,
+                });
+            }
+        }
+        Ok(self.backprop(model, cost, x0, us, grad))
+    }
+
+    fn forward(&mut self, model: &dyn Dynamics, cost: &Cost, x0: &[f32], us: &[f32]) -> f32 {
+        let (s, m) = (x0.len(), self.bounds.dim());
+        self.xs.resize((self.horizon + 1) * s, 0.0);
+        self.xs[..s].copy_from_slice(x0);
+        let mut v = 0.0;
+        for t in 0..self.horizon {
+            let (done, rest) = self.xs.split_at_mut((t + 1) * s);
+            let u = &us[t * m..(t + 1) * m];
+            model.step(&done[t * s..], u, 1, &mut rest[..s], &mut self.ws[t]);
+            cost.stage_batch(&rest[..s], u, 1, &mut self.stage);
+            v += self.stage[0];
+        }
+        v
+    }
+
+    fn backprop(
+        &mut self,
+        model: &dyn Dynamics,
+        cost: &Cost,
+        x0: &[f32],
+        us: &[f32],
+        grad: &mut [f32],
+    ) -> f32 {
+        let (s, m) = (x0.len(), self.bounds.dim());
+        let v = self.forward(model, cost, x0, us);
+        self.lambda.resize(s, 0.0);
+        self.lambda.fill(0.0);
+        self.gx.resize(s, 0.0);
+        self.cgx.resize(s, 0.0);
+        // λ = dV/dx_{t+1} accumulated backwards; V = Σ_t c(x_{t+1}, u_t).
+        for t in (0..self.horizon).rev() {
+            let x_next = &self.xs[(t + 1) * s..(t + 2) * s];
+            let u = &us[t * m..(t + 1) * m];
+            cost.grad_batch(x_next, u, 1, &mut self.cgx, &mut self.cgu);
+            for (l, c) in self.lambda.iter_mut().zip(&self.cgx) {
+                *l += c;
+            }
+            let x = &self.xs[t * s..(t + 1) * s];
+            model.vjp(
+                x,
+                u,
+                1,
+                &self.lambda,
+                &mut self.gx,
+                &mut self.gu,
+                &mut self.ws[t],
+            );
+            for d in 0..m {
+                grad[t * m + d] = self.gu[d] + self.cgu[d];
+            }
+            std::mem::swap(&mut self.lambda, &mut self.gx);
+        }
+        v
+    }
+}
+
+impl Planner for GradientDescent {
+    fn reset(&mut self) {
+        self.us.fill(0.0);
+        self.bounds.clamp_rows(&mut self.us);
+        self.warm = false;
+    }
+
+    fn reseed(&mut self, _seed: u64) {}
+
+    fn plan(&mut self, model: &dyn Dynamics, cost: &Cost, x0: &[f32]) -> Result<Plan, PlanError> {
+        check_dims(model, cost, &self.bounds, x0)?;
+        if !x0.iter().all(|v| v.is_finite()) {
+            return Ok(self.bounds.fallback(Fallback::NonFiniteState));
+        }
+        let (m, h) = (self.bounds.dim(), self.horizon);
+        if self.warm {
+            self.us.copy_within(m.., 0);
+            let safe = self.bounds.safe_action();
+            self.us[(h - 1) * m..].copy_from_slice(&safe);
+        }
+        let mut us = std::mem::take(&mut self.us);
+        let mut grad = std::mem::take(&mut self.grad);
+        for _ in 0..self.steps {
+            self.backprop(model, cost, x0, &us, &mut grad);
+            if !grad.iter().all(|g| g.is_finite()) {
+                break;
+            }
+            for (u, g) in us.iter_mut().zip(&grad) {
+                *u -= self.learning_rate * g;
+            }
+            self.bounds.clamp_rows(&mut us);
+        }
+        let v = self.forward(model, cost, x0, &us);
+        self.us = us;
+        self.grad = grad;
+        if v.is_finite() {
+            self.warm = true;
+            Ok(Plan {
+                action: self.us[..m].to_vec(),
+                predicted_cost: v,
+                fallback: None,
+            })
+        } else {
+            self.reset();
+            Ok(self.bounds.fallback(Fallback::NonFiniteCost))
+        }
+    }
+
+    fn horizon(&self) -> usize {
+        self.horizon
+    }
+
+    fn kind(&self) -> &'static str {
+        "gradient"
+    }
+}
