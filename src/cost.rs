@@ -82,7 +82,9 @@ pub struct CostConfig {
 #[derive(Debug, Error)]
 pub enum CostError {
     /// A state index is out of range.
-    #[error("cost term {term} ({kind}): state index {index} out of range for state dim {state_dim}")]
+    #[error(
+        "cost term {term} ({kind}): state index {index} out of range for state dim {state_dim}"
+    )]
     Index {
         /// Term number (0-based).
         term: usize,

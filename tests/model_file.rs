@@ -2,16 +2,20 @@
 //! weights, inconsistent shapes and task mismatches.
 
 use mbmpc::model::{
-    file_sha256, load, load_with_meta, save, train, ModelError, ModelMeta, TrainConfig,
-    Transitions,
+    file_sha256, load, load_with_meta, save, train, ModelError, ModelMeta, TrainConfig, Transitions,
 };
 
 fn small_model() -> (mbmpc::model::DynamicsModel, ModelMeta) {
     let mut d = Transitions::new(3, 2);
     for i in 0..50 {
         let f = i as f32 / 50.0;
-        d.push(&[f, -f, 0.5 * f], &[f * f, 1.0 - f], &[f + 0.1, -f, 0.4 * f], 0)
-            .expect("row");
+        d.push(
+            &[f, -f, 0.5 * f],
+            &[f * f, 1.0 - f],
+            &[f + 0.1, -f, 0.4 * f],
+            0,
+        )
+        .expect("row");
     }
     let cfg = TrainConfig {
         epochs: 3,
@@ -46,7 +50,11 @@ fn round_trip_is_exact() {
     assert_eq!(h1.len(), 64);
     assert!(h1.chars().all(|c| c.is_ascii_hexdigit()));
     save(&path, &model, &meta).expect("save again");
-    assert_eq!(file_sha256(&path).expect("hash"), h1, "same content, same hash");
+    assert_eq!(
+        file_sha256(&path).expect("hash"),
+        h1,
+        "same content, same hash"
+    );
     let text = std::fs::read_to_string(&path).expect("read");
     assert!(text.contains("\"format\": \"mbmpc-dynamics-model\""));
     assert!(text.contains("\"hidden\""));

@@ -20,7 +20,10 @@ fn loss(mlp: &Mlp, input: &[f32], n: usize, r: &[f32]) -> f64 {
 fn close(analytic: f32, numeric: f64, what: &str) {
     let err = (f64::from(analytic) - numeric).abs();
     let tol = 2e-2 * numeric.abs().max(1.0);
-    assert!(err < tol, "{what}: analytic {analytic} vs numeric {numeric}");
+    assert!(
+        err < tol,
+        "{what}: analytic {analytic} vs numeric {numeric}"
+    );
 }
 
 #[test]
@@ -48,7 +51,11 @@ fn mlp_backward_matches_finite_differences() {
             mlp.layers[l].weights[i] = w0 - eps;
             let lm = loss(&mlp, &input, n, &r);
             mlp.layers[l].weights[i] = w0;
-            close(grads.weights[l][i], (lp - lm) / (2.0 * f64::from(eps)), "dW");
+            close(
+                grads.weights[l][i],
+                (lp - lm) / (2.0 * f64::from(eps)),
+                "dW",
+            );
         }
         for i in 0..mlp.layers[l].bias.len() {
             let b0 = mlp.layers[l].bias[i];
@@ -123,7 +130,9 @@ fn dynamics_vjp_matches_finite_differences() {
     let l = |xs: &[f32], us: &[f32]| -> f64 {
         let mut out = vec![0.0; n * s];
         let mut w = Workspace::new();
-        model.predict_batch(xs, us, n, &mut out, &mut w).expect("shapes");
+        model
+            .predict_batch(xs, us, n, &mut out, &mut w)
+            .expect("shapes");
         out.iter().zip(&g).map(|(o, g)| f64::from(o * g)).sum()
     };
     let eps = 1e-3f32;

@@ -1,6 +1,8 @@
 //! Training: the loss falls on a synthetic linear system, a seed fixes the result, the
 //! iteration window, config parsing, and the cart-pole-sized fit stays fast.
 
+#![allow(clippy::needless_range_loop)]
+
 use mbmpc::model::{train, Dynamics, TrainConfig, TrainError, Transitions, Workspace};
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64Mcg;
@@ -22,7 +24,8 @@ fn linear_data(rows: usize, seed: u64) -> Transitions {
         let xn: Vec<f32> = (0..4)
             .map(|r| (0..4).map(|c| a[r][c] * x[c]).sum::<f32>() + b[r] * u[0])
             .collect();
-        d.push(&x, &u, &xn, (i % 3) as i32 - 1).expect("row lengths");
+        d.push(&x, &u, &xn, (i % 3) as i32 - 1)
+            .expect("row lengths");
     }
     d
 }
@@ -48,7 +51,10 @@ fn training_reduces_loss_and_is_deterministic() {
     assert_eq!(report.epoch_losses.len(), 40);
     assert!(report.epoch_losses[39] < 0.1 * report.epoch_losses[0]);
     let val = report.val_loss.expect("validation split");
-    assert!(report.train_loss < 0.02 * baseline, "{report:?} baseline {baseline}");
+    assert!(
+        report.train_loss < 0.02 * baseline,
+        "{report:?} baseline {baseline}"
+    );
     assert!(val < 0.02 * baseline, "{report:?} baseline {baseline}");
     assert_eq!(model.state_dim(), 4);
     assert_eq!(model.hidden(), vec![32]);
@@ -65,7 +71,12 @@ fn training_reduces_loss_and_is_deterministic() {
     let u = [0.4f32];
     let mut xn = [0.0f32; 4];
     model.step(&x, &u, 1, &mut xn, &mut ws);
-    let truth = [0.5 - 0.006, -0.294 + 0.01 + 0.04, 0.202, 0.005 - 0.02 + 0.097 + 0.2];
+    let truth = [
+        0.5 - 0.006,
+        -0.294 + 0.01 + 0.04,
+        0.202,
+        0.005 - 0.02 + 0.097 + 0.2,
+    ];
     for j in 0..4 {
         assert!((xn[j] - truth[j]).abs() < 0.05, "{xn:?} vs {truth:?}");
     }
@@ -109,7 +120,10 @@ fn bad_inputs_are_errors() {
         batch_size: 0,
         ..TrainConfig::default()
     };
-    assert!(matches!(train(&linear_data(10, 3), &cfg, 0), Err(TrainError::Config(_))));
+    assert!(matches!(
+        train(&linear_data(10, 3), &cfg, 0),
+        Err(TrainError::Config(_))
+    ));
     let mut d = Transitions::new(2, 1);
     assert!(d.push(&[0.0; 2], &[0.0; 2], &[0.0; 2], 0).is_err());
     assert_eq!(d.len(), 0);
@@ -117,7 +131,9 @@ fn bad_inputs_are_errors() {
 
 #[test]
 fn train_config_parses_with_defaults_and_rejects_unknown_keys() {
-    let cfg: TrainConfig = toml::from_str("hidden = [64]\nbatch_size = 128\nepochs = 100\nwindow_iterations = 5").expect("parse");
+    let cfg: TrainConfig =
+        toml::from_str("hidden = [64]\nbatch_size = 128\nepochs = 100\nwindow_iterations = 5")
+            .expect("parse");
     assert_eq!(cfg.hidden, vec![64]);
     assert_eq!(cfg.window_iterations, Some(5));
     assert_eq!(cfg.learning_rate, 1e-3);

@@ -230,7 +230,10 @@ pub fn load_with_meta(path: &Path) -> Result<(DynamicsModel, ModelMeta), ModelEr
         )));
     }
     if file.activation != "relu" {
-        return Err(invalid(format!("activation {:?} (only relu)", file.activation)));
+        return Err(invalid(format!(
+            "activation {:?} (only relu)",
+            file.activation
+        )));
     }
     Ok((model, file.meta))
 }

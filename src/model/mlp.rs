@@ -188,7 +188,11 @@ impl Mlp {
                 .iter()
                 .map(|l| vec![0.0; l.weights.len()])
                 .collect(),
-            bias: self.layers.iter().map(|l| vec![0.0; l.bias.len()]).collect(),
+            bias: self
+                .layers
+                .iter()
+                .map(|l| vec![0.0; l.bias.len()])
+                .collect(),
         }
     }
 

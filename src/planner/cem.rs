@@ -13,7 +13,10 @@ use rand::SeedableRng;
 use rand_distr::{Distribution, StandardNormal};
 use rand_pcg::Pcg64Mcg;
 
-use super::{argmin_finite, check_dims, Bounds, Dynamics, Fallback, PerDim, Plan, PlanError, Planner, Rollout};
+use super::{
+    argmin_finite, check_dims, Bounds, Dynamics, Fallback, PerDim, Plan, PlanError, Planner,
+    Rollout,
+};
 use crate::cost::Cost;
 
 /// CEM settings (see [`super::PlannerConfig::Cem`] for their meaning and defaults).

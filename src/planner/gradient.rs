@@ -43,7 +43,9 @@ impl GradientDescent {
         learning_rate: f32,
     ) -> Result<GradientDescent, PlanError> {
         if horizon == 0 {
-            return Err(PlanError::Config("gradient: horizon must be at least 1".into()));
+            return Err(PlanError::Config(
+                "gradient: horizon must be at least 1".into(),
+            ));
         }
         if !(learning_rate.is_finite() && learning_rate >= 0.0) {
             return Err(PlanError::Config(

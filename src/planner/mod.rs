@@ -246,7 +246,11 @@ impl Bounds {
         let m = self.dim();
         for row in us.chunks_exact_mut(m) {
             for ((u, l), h) in row.iter_mut().zip(&self.lo).zip(&self.hi) {
-                *u = if u.is_nan() { 0.0f32.clamp(*l, *h) } else { u.clamp(*l, *h) };
+                *u = if u.is_nan() {
+                    0.0f32.clamp(*l, *h)
+                } else {
+                    u.clamp(*l, *h)
+                };
             }
         }
     }

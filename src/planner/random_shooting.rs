@@ -5,7 +5,10 @@
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64Mcg;
 
-use super::{argmin_finite, check_dims, Bounds, Dynamics, Fallback, PerDim, Plan, PlanError, Planner, Rollout};
+use super::{
+    argmin_finite, check_dims, Bounds, Dynamics, Fallback, PerDim, Plan, PlanError, Planner,
+    Rollout,
+};
 use crate::cost::Cost;
 
 /// The random-shooting planner.
@@ -44,7 +47,9 @@ impl RandomShooting {
             let r = r.expand(m, "random_shooting range")?;
             for d in 0..m {
                 if r[d] < 0.0 {
-                    return Err(PlanError::Config("random_shooting: range must be >= 0".into()));
+                    return Err(PlanError::Config(
+                        "random_shooting: range must be >= 0".into(),
+                    ));
                 }
                 sample_lo[d] = (-r[d]).clamp(bounds.lo[d], bounds.hi[d]);
                 sample_hi[d] = r[d].clamp(bounds.lo[d], bounds.hi[d]);
@@ -84,8 +89,16 @@ impl Planner for RandomShooting {
         }
         self.bounds.clamp_rows(&mut self.seqs);
         let k = self.samples;
-        self.rollout
-            .costs(model, cost, x0, &self.seqs, k, self.horizon, m, &mut self.costs);
+        self.rollout.costs(
+            model,
+            cost,
+            x0,
+            &self.seqs,
+            k,
+            self.horizon,
+            m,
+            &mut self.costs,
+        );
         match argmin_finite(&self.costs) {
             Some(j) => Ok(Plan {
                 action: self.seqs[j * m..(j + 1) * m].to_vec(),

@@ -1,0 +1,501 @@
+//! The three planners on analytic problems with known minimisers, bounds, warm starts,
+//! the NaN fallback, the gradient against finite differences, and the config format.
+
+use mbmpc::cost::{Cost, CostConfig};
+use mbmpc::model::{Dynamics, DynamicsModel, Mlp, Normalizer, WeightInit, Workspace};
+use mbmpc::planner::{
+    build, Bounds, Cem, Fallback, GradientDescent, PerDim, Planner, PlannerConfig,
+};
+use rand::{Rng, SeedableRng};
+use rand_pcg::Pcg64Mcg;
+
+/// x' = A x + B u, A s × s and B s × m row-major.
+struct Linear {
+    s: usize,
+    m: usize,
+    a: Vec<f32>,
+    b: Vec<f32>,
+}
+
+impl Linear {
+    /// u moves x directly: x' = x + u.
+    fn integrator(dim: usize) -> Linear {
+        let mut a = vec![0.0; dim * dim];
+        let mut b = vec![0.0; dim * dim];
+        for i in 0..dim {
+            a[i * dim + i] = 1.0;
+            b[i * dim + i] = 1.0;
+        }
+        Linear {
+            s: dim,
+            m: dim,
+            a,
+            b,
+        }
+    }
+
+    /// 1-D point mass [p, v] pushed by force u, step dt.
+    fn point_mass(dt: f32) -> Linear {
+        Linear {
+            s: 2,
+            m: 1,
+            a: vec![1.0, dt, 0.0, 1.0],
+            b: vec![0.0, dt],
+        }
+    }
+}
+
+impl Dynamics for Linear {
+    fn state_dim(&self) -> usize {
+        self.s
+    }
+    fn action_dim(&self) -> usize {
+        self.m
+    }
+    fn step(&self, xs: &[f32], us: &[f32], n: usize, out: &mut [f32], _ws: &mut Workspace) {
+        let (s, m) = (self.s, self.m);
+        for r in 0..n {
+            for i in 0..s {
+                let mut v = 0.0;
+                for j in 0..s {
+                    v += self.a[i * s + j] * xs[r * s + j];
+                }
+                for j in 0..m {
+                    v += self.b[i * m + j] * us[r * m + j];
+                }
+                out[r * s + i] = v;
+            }
+        }
+    }
+    fn vjp(
+        &self,
+        _xs: &[f32],
+        _us: &[f32],
+        n: usize,
+        g: &[f32],
+        gx: &mut [f32],
+        gu: &mut [f32],
+        _ws: &mut Workspace,
+    ) {
+        let (s, m) = (self.s, self.m);
+        for r in 0..n {
+            for j in 0..s {
+                gx[r * s + j] = (0..s).map(|i| self.a[i * s + j] * g[r * s + i]).sum();
+            }
+            for j in 0..m {
+                gu[r * m + j] = (0..s).map(|i| self.b[i * m + j] * g[r * s + i]).sum();
+            }
+        }
+    }
+}
+
+/// A model whose every prediction is NaN.
+struct Broken;
+
+impl Dynamics for Broken {
+    fn state_dim(&self) -> usize {
+        2
+    }
+    fn action_dim(&self) -> usize {
+        1
+    }
+    fn step(&self, _: &[f32], _: &[f32], _: usize, out: &mut [f32], _: &mut Workspace) {
+        out.fill(f32::NAN);
+    }
+    fn vjp(
+        &self,
+        _: &[f32],
+        _: &[f32],
+        _: usize,
+        _: &[f32],
+        gx: &mut [f32],
+        gu: &mut [f32],
+        _: &mut Workspace,
+    ) {
+        gx.fill(f32::NAN);
+        gu.fill(f32::NAN);
+    }
+}
+
+fn cost(toml_text: &str, s: usize, m: usize) -> Cost {
+    let cfg: CostConfig = toml::from_str(toml_text).expect("cost parse");
+    Cost::new(&cfg, s, m).expect("cost valid")
+}
+
+fn configs(horizon: usize) -> Vec<PlannerConfig> {
+    vec![
+        PlannerConfig::RandomShooting {
+            horizon,
+            samples: 2000,
+            range: None,
+        },
+        PlannerConfig::Cem {
+            horizon,
+            samples: 200,
+            elites: 10,
+            iterations: 6,
+            init_mean: PerDim::Scalar(0.0),
+            init_var: PerDim::Scalar(1.0),
+            alpha: 0.0,
+        },
+        PlannerConfig::Gradient {
+            horizon,
+            steps: 200,
+            learning_rate: 0.2,
+        },
+    ]
+}
+
+#[test]
+fn each_planner_finds_the_minimiser_of_a_quadratic() {
+    // x' = x + u, c = ‖x' − t‖² + 0.5 ‖u‖²: with H = 1 the minimiser is
+    // u* = (t − x0) / 1.5.
+    let model = Linear::integrator(2);
+    let c = cost(
+        "[[terms]]\nkind = \"state_quadratic\"\nindices = [0, 1]\ntarget = [0.5, -0.2]\n\
+         [[terms]]\nkind = \"action_quadratic\"\nweight = 0.5\n",
+        2,
+        2,
+    );
+    let x0 = [-0.4f32, 0.7];
+    let u_star = [(0.5 + 0.4) / 1.5, (-0.2 - 0.7) / 1.5];
+    for (cfg, tol) in configs(1).into_iter().zip([0.08, 0.02, 1e-3]) {
+        let mut p = build(&cfg, &[-1.0, -1.0], &[1.0, 1.0], 3).expect("build");
+        let plan = p.plan(&model, &c, &x0).expect("plan");
+        assert!(plan.fallback.is_none());
+        for d in 0..2 {
+            assert!(
+                (plan.action[d] - u_star[d]).abs() < tol,
+                "{}: {:?} vs {u_star:?}",
+                p.kind(),
+                plan.action
+            );
+        }
+        let expected = c.stage(
+            &[x0[0] + plan.action[0], x0[1] + plan.action[1]],
+            &plan.action,
+        );
+        assert!(
+            (plan.predicted_cost - expected).abs() < 1e-4,
+            "{}",
+            p.kind()
+        );
+    }
+}
+
+#[test]
+fn each_planner_drives_a_point_mass_to_the_origin() {
+    let model = Linear::point_mass(0.1);
+    let c = cost(
+        "[[terms]]\nkind = \"state_quadratic\"\nindices = [0, 1]\nweights = [1.0, 0.1]\n\
+         [[terms]]\nkind = \"action_quadratic\"\nweight = 0.001\n",
+        2,
+        1,
+    );
+    for cfg in configs(10) {
+        let mut p = build(&cfg, &[-2.0], &[2.0], 5).expect("build");
+        p.reset();
+        let mut x = [1.0f32, 0.0];
+        let mut ws = Workspace::new();
+        for _ in 0..80 {
+            let plan = p.plan(&model, &c, &x).expect("plan");
+            assert!(plan.action[0].abs() <= 2.0);
+            let mut next = [0.0; 2];
+            model.step(&x, &plan.action, 1, &mut next, &mut ws);
+            x = next;
+        }
+        assert!(
+            x[0].abs() < 0.1 && x[1].abs() < 0.2,
+            "{}: final {x:?}",
+            p.kind()
+        );
+    }
+}
+
+#[test]
+fn actions_always_respect_the_bounds() {
+    // The target is far outside the bounds: the best action sits on them.
+    let model = Linear::integrator(2);
+    let c = cost(
+        "[[terms]]\nkind = \"state_quadratic\"\nindices = [0, 1]\ntarget = [50.0, -50.0]\n",
+        2,
+        2,
+    );
+    let (lo, hi) = ([-0.5f32, 0.25], [1.0f32, 0.75]);
+    let mut rng = Pcg64Mcg::seed_from_u64(1);
+    for cfg in configs(5) {
+        let mut p = build(&cfg, &lo, &hi, 8).expect("build");
+        for _ in 0..20 {
+            let x0 = [rng.gen_range(-3.0f32..3.0), rng.gen_range(-3.0f32..3.0)];
+            let plan = p.plan(&model, &c, &x0).expect("plan");
+            for d in 0..2 {
+                assert!(
+                    plan.action[d] >= lo[d] && plan.action[d] <= hi[d],
+                    "{}: {:?}",
+                    p.kind(),
+                    plan.action
+                );
+            }
+            assert!(plan.predicted_cost.is_finite());
+        }
+    }
+    // With H = 1 the best action is the corner nearest the target.
+    for cfg in configs(1) {
+        let mut p = build(&cfg, &lo, &hi, 8).expect("build");
+        let plan = p.plan(&model, &c, &[0.0, 0.0]).expect("plan");
+        assert!(plan.action[0] > 0.9, "{}: {:?}", p.kind(), plan.action);
+        assert!(plan.action[1] < 0.3, "{}: {:?}", p.kind(), plan.action);
+    }
+}
+
+#[test]
+fn nan_model_falls_back_to_the_safe_action() {
+    let c = cost(
+        "[[terms]]\nkind = \"state_quadratic\"\nindices = [0]\n[[terms]]\nkind = \"action_quadratic\"\n",
+        2,
+        1,
+    );
+    for cfg in configs(4) {
+        // Zero is outside [0.5, 1]: the safe action is 0.5.
+        let mut p = build(&cfg, &[0.5], &[1.0], 1).expect("build");
+        let plan = p.plan(&Broken, &c, &[0.0, 0.0]).expect("plan");
+        assert_eq!(plan.action, vec![0.5], "{}", p.kind());
+        assert_eq!(plan.fallback, Some(Fallback::NonFiniteCost), "{}", p.kind());
+        let model = Linear::point_mass(0.1);
+        let plan = p.plan(&model, &c, &[f32::NAN, 0.0]).expect("plan");
+        assert_eq!(plan.fallback, Some(Fallback::NonFiniteState));
+        assert_eq!(plan.action, vec![0.5]);
+    }
+}
+
+#[test]
+fn dimension_mismatches_are_errors() {
+    let model = Linear::point_mass(0.1);
+    let c = cost("[[terms]]\nkind = \"action_quadratic\"\n", 2, 1);
+    for cfg in configs(3) {
+        let mut p = build(&cfg, &[-1.0, -1.0], &[1.0, 1.0], 0).expect("build");
+        assert!(p.plan(&model, &c, &[0.0, 0.0]).is_err());
+        let mut p = build(&cfg, &[-1.0], &[1.0], 0).expect("build");
+        assert!(p.plan(&model, &c, &[0.0, 0.0, 0.0]).is_err());
+    }
+    assert!(build(&configs(3)[0], &[1.0], &[-1.0], 0).is_err());
+    assert!(build(&configs(3)[0], &[-1.0], &[1.0, 2.0], 0).is_err());
+}
+
+#[test]
+fn cem_warm_start_shifts_the_mean() {
+    let model = Linear::point_mass(0.1);
+    let c = cost(
+        "[[terms]]\nkind = \"state_quadratic\"\nindices = [0]\n[[terms]]\nkind = \"action_quadratic\"\nweight = 0.01\n",
+        2,
+        1,
+    );
+    let bounds = Bounds::new(&[-3.0], &[3.0]).expect("bounds");
+    let params = mbmpc::planner::cem::CemParams {
+        horizon: 5,
+        samples: 50,
+        elites: 5,
+        iterations: 3,
+        init_mean: PerDim::Scalar(0.25),
+        init_var: PerDim::Vector(vec![4.0]),
+        alpha: 0.0,
+    };
+    let mut cem = Cem::new(bounds, params.clone(), 2).expect("cem");
+    assert_eq!(cem.warm_start_mean(), vec![0.25; 5]);
+    let plan = cem.plan(&model, &c, &[1.0, 0.0]).expect("plan");
+    let mean = cem.mean().to_vec();
+    assert_eq!(plan.action[0], mean[0]);
+    let warm = cem.warm_start_mean();
+    assert_eq!(&warm[..4], &mean[1..]);
+    assert_eq!(warm[4], 0.25);
+    // With zero iterations a plan returns the warm-start mean's first step unchanged.
+    let mut frozen = Cem::new(
+        Bounds::new(&[-3.0], &[3.0]).expect("bounds"),
+        mbmpc::planner::cem::CemParams {
+            iterations: 0,
+            ..params
+        },
+        2,
+    )
+    .expect("cem");
+    let p1 = frozen.plan(&model, &c, &[1.0, 0.0]).expect("plan");
+    assert_eq!(p1.action, vec![0.25]);
+    cem.reset();
+    assert_eq!(cem.warm_start_mean(), vec![0.25; 5]);
+    // Same seed, same plans.
+    let mut a = build(&configs(5)[1], &[-2.0], &[2.0], 77).expect("build");
+    let mut b = build(&configs(5)[1], &[-2.0], &[2.0], 77).expect("build");
+    for _ in 0..3 {
+        assert_eq!(
+            a.plan(&model, &c, &[1.0, 0.0]).expect("plan"),
+            b.plan(&model, &c, &[1.0, 0.0]).expect("plan")
+        );
+    }
+    b.reseed(78);
+    a.reset();
+    b.reset();
+    assert_ne!(
+        a.plan(&model, &c, &[1.0, 0.0]).expect("plan"),
+        b.plan(&model, &c, &[1.0, 0.0]).expect("plan")
+    );
+}
+
+#[test]
+fn gradient_warm_start_shifts_and_reset_zeroes() {
+    let model = Linear::point_mass(0.1);
+    let c = cost(
+        "[[terms]]\nkind = \"state_quadratic\"\nindices = [0]\n",
+        2,
+        1,
+    );
+    let bounds = Bounds::new(&[-1.0], &[1.0]).expect("bounds");
+    let mut g = GradientDescent::new(bounds, 4, 3, 0.5).expect("gd");
+    assert_eq!(g.solution(), &[0.0; 4]);
+    g.plan(&model, &c, &[1.0, 0.0]).expect("plan");
+    let sol = g.solution().to_vec();
+    assert!(sol.iter().any(|u| *u != 0.0));
+    // Zero steps: the plan is the shifted previous solution.
+    let mut g0 =
+        GradientDescent::new(Bounds::new(&[-1.0], &[1.0]).expect("b"), 4, 0, 0.5).expect("gd");
+    let p = g0.plan(&model, &c, &[1.0, 0.0]).expect("plan");
+    assert_eq!(p.action, vec![0.0]);
+    g.reset();
+    assert_eq!(g.solution(), &[0.0; 4]);
+}
+
+#[test]
+fn planner_gradient_matches_finite_differences() {
+    let mut rng = Pcg64Mcg::seed_from_u64(21);
+    let (s, m, h) = (4, 2, 5);
+    let mut mlp = Mlp::init(&[s + m, 16, s], WeightInit::GlorotUniform, &mut rng);
+    for l in &mut mlp.layers {
+        for b in &mut l.bias {
+            *b = rng.gen_range(-0.2..0.2);
+        }
+    }
+    let model = DynamicsModel::new(
+        s,
+        m,
+        Normalizer {
+            mean: vec![0.1; s + m],
+            std: vec![1.5; s + m],
+        },
+        Normalizer {
+            mean: vec![0.0; s],
+            std: vec![0.2; s],
+        },
+        mlp,
+    )
+    .expect("model");
+    let c = cost(
+        "[[terms]]\nkind = \"state_quadratic\"\nindices = [0, 1]\ntarget = [0.3, -0.1]\n\
+         [[terms]]\nkind = \"state_quadratic\"\nindices = [2, 3]\nweight = 0.02\n\
+         [[terms]]\nkind = \"action_quadratic\"\nweight = 0.05\n\
+         [[terms]]\nkind = \"log_distance\"\nindices = [0, 1]\ntarget = [0.3, -0.1]\nalpha = 0.05\n",
+        s,
+        m,
+    );
+    let mut g = GradientDescent::new(Bounds::new(&[-1.0; 2], &[1.0; 2]).expect("b"), h, 1, 0.1)
+        .expect("gd");
+    let x0 = [0.2f32, -0.3, 0.5, 0.1];
+    let us: Vec<f32> = (0..h * m).map(|_| rng.gen_range(-1.0..1.0)).collect();
+    let mut grad = vec![0.0; h * m];
+    let v = g
+        .value_and_gradient(&model, &c, &x0, &us, &mut grad)
+        .expect("grad");
+    assert!(v.is_finite());
+    let eps = 1e-3f32;
+    let mut scratch = vec![0.0; h * m];
+    for i in 0..h * m {
+        let mut up = us.clone();
+        up[i] += eps;
+        let vp = g
+            .value_and_gradient(&model, &c, &x0, &up, &mut scratch)
+            .expect("v");
+        up[i] -= 2.0 * eps;
+        let vm = g
+            .value_and_gradient(&model, &c, &x0, &up, &mut scratch)
+            .expect("v");
+        let num = f64::from(vp - vm) / (2.0 * f64::from(eps));
+        let err = (f64::from(grad[i]) - num).abs();
+        assert!(
+            err < 2e-2 * num.abs().max(1.0),
+            "du[{i}]: {} vs {num}",
+            grad[i]
+        );
+    }
+    assert!(grad.iter().any(|g| g.abs() > 1e-2));
+}
+
+#[test]
+fn planner_config_is_a_tagged_enum() {
+    #[derive(serde::Deserialize)]
+    struct Wrap {
+        planner: PlannerConfig,
+    }
+    let w: Wrap = toml::from_str(
+        "[planner]\nkind = \"cem\"\nhorizon = 10\nsamples = 200\nelites = 10\n\
+         iterations = 4\ninit_var = [36, 36, 36, 4, 1, 1, 1]\n",
+    )
+    .expect("parse");
+    match &w.planner {
+        PlannerConfig::Cem {
+            init_var,
+            init_mean,
+            ..
+        } => {
+            assert_eq!(
+                init_var,
+                &PerDim::Vector(vec![36.0, 36.0, 36.0, 4.0, 1.0, 1.0, 1.0])
+            );
+            assert_eq!(init_mean, &PerDim::Scalar(0.0));
+        }
+        other => panic!("parsed {other:?}"),
+    }
+    let w: Wrap = toml::from_str("[planner]\nkind = \"cem\"\ninit_var = 25\n").expect("parse");
+    assert!(matches!(
+        w.planner,
+        PlannerConfig::Cem { init_var: PerDim::Scalar(v), .. } if v == 25.0
+    ));
+    let w: Wrap = toml::from_str(
+        "[planner]\nkind = \"gradient\"\nsteps = 3\nlearning_rate = 0.01\nhorizon = 5\n",
+    )
+    .expect("parse");
+    assert!(matches!(
+        w.planner,
+        PlannerConfig::Gradient {
+            steps: 3,
+            horizon: 5,
+            ..
+        }
+    ));
+    let w: Wrap = toml::from_str("[planner]\nkind = \"random_shooting\"\n").expect("parse");
+    assert!(matches!(
+        w.planner,
+        PlannerConfig::RandomShooting {
+            horizon: 10,
+            samples: 2000,
+            range: None
+        }
+    ));
+    // Unknown keys and kinds are parse errors.
+    assert!(toml::from_str::<Wrap>("[planner]\nkind = \"cem\"\nelite = 5\n").is_err());
+    assert!(toml::from_str::<Wrap>("[planner]\nkind = \"mppi\"\n").is_err());
+    // An init_var of the wrong length fails when built.
+    let w: Wrap = toml::from_str("[planner]\nkind = \"cem\"\ninit_var = [1, 2]\n").expect("parse");
+    assert!(build(&w.planner, &[-1.0; 3], &[1.0; 3], 0).is_err());
+    // Range narrows random shooting.
+    let w: Wrap =
+        toml::from_str("[planner]\nkind = \"random_shooting\"\nrange = [0.1]\nsamples = 50\n")
+            .expect("parse");
+    let mut p = build(&w.planner, &[-5.0], &[5.0], 0).expect("build");
+    let c = cost(
+        "[[terms]]\nkind = \"state_quadratic\"\nindices = [0]\ntarget = [100.0]\n",
+        2,
+        1,
+    );
+    let plan = p
+        .plan(&Linear::point_mass(0.1), &c, &[0.0, 0.0])
+        .expect("plan");
+    assert!(plan.action[0].abs() <= 0.1);
+}
