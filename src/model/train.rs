@@ -42,7 +42,11 @@ pub struct TrainConfig {
     pub init: WeightInit,
     /// Normalise the state change the network is trained on by its mean and standard
     /// deviation (as Nagabandi et al. do). Default true: without it the small position
-    /// changes are drowned by the large velocity changes in the loss.
+    /// changes are drowned by the large velocity changes in the loss. Measured on
+    /// cart-pole-like data (7500 rows, default config, `measure_output_normalisation` in
+    /// tests/model_train.rs): validation loss 4.6e-7 with vs 2.2e-6 without, and the
+    /// relative error of the predicted change in x and θ 1e-6 with vs 1.5e-3 / 7.8e-4
+    /// without.
     pub normalize_output: bool,
 }
 
