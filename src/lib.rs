@@ -2,12 +2,25 @@
 //! model (Kivi's thesis, after Nagabandi et al. 2017 and Chua et al. 2018), built as LCM
 //! processes around a MuJoCo plant. See ARCHITECTURE.md for where to start reading.
 
+pub mod cli;
+pub mod config;
+pub mod control;
+pub mod controller;
 pub mod cost;
+pub mod dataset;
+pub mod evaluate;
+pub mod fsutil;
 pub mod lcm;
-pub mod msg;
+pub mod logger;
 pub mod model;
+pub mod msg;
 pub mod planner;
+pub mod proc;
+pub mod run;
+pub mod seeds;
 pub mod sim;
+pub mod task;
+pub mod train_cmd;
 
 /// Message types generated from `tests/lcmtypes/*.lcm`, for the lcm-gen parity tests.
 #[doc(hidden)]
