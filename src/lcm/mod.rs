@@ -1,5 +1,7 @@
 //! LCM: the message trait, the generated message types, and the transport over liblcm.
 
+mod ffi;
 pub mod message;
 pub mod transport;
 pub use message::{DecodeError, EncodeError, LcmMessage};
+pub use transport::{Inbox, Lcm, LcmError, RawMessage, Received};
