@@ -11,7 +11,10 @@ pub enum DecodeError {
     #[error("invalid array length {len} for {field}")]
     ArrayLength { field: &'static str, len: i64 },
     #[error("invalid string in {field}: {why}")]
-    String { field: &'static str, why: &'static str },
+    String {
+        field: &'static str,
+        why: &'static str,
+    },
     #[error("{0} trailing bytes after the message")]
     Trailing(usize),
     #[error("{field}: {why}")]
@@ -19,13 +22,20 @@ pub enum DecodeError {
 }
 
 /// Why a message could not be encoded: a variable array whose length disagrees with
-/// its count member, or a string with an interior NUL.
+/// its count member, a string with an interior NUL, or a string too long for LCM's
+/// int32 length prefix.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum EncodeError {
     #[error("{field}: array length {len} disagrees with its count member {count}")]
-    Length { field: &'static str, len: usize, count: i64 },
+    Length {
+        field: &'static str,
+        len: usize,
+        count: i64,
+    },
     #[error("{field}: string contains a NUL byte")]
     Nul { field: &'static str },
+    #[error("{field}: string of {len} bytes is too long for LCM's int32 length")]
+    TooLong { field: &'static str, len: usize },
 }
 
 /// An LCM message type: `encode` writes the 8-byte fingerprint then the fields
