@@ -1,5 +1,6 @@
 //! LCM: the message trait, the generated message types, and the transport over liblcm.
 
+pub mod codec;
 mod ffi;
 pub mod message;
 pub mod transport;
