@@ -427,3 +427,43 @@ fn different_ports_are_isolated() {
         .expect("wait_for");
     assert_eq!(got, None, "another port's traffic must not arrive");
 }
+
+/// `Lcm::new(None)` reads `LCM_DEFAULT_URL`: checked in a child run of this test binary,
+/// so that setting the variable cannot race with the other tests' threads.
+#[test]
+fn none_uses_lcm_default_url() {
+    const CHILD: &str = "MBMPC_TEST_ENV_CHILD";
+    if std::env::var_os(CHILD).is_some() {
+        let want = std::env::var("LCM_DEFAULT_URL").expect("set by the parent");
+        let lcm = Lcm::new(None).expect("LCM from LCM_DEFAULT_URL");
+        assert_eq!(lcm.url(), want);
+        println!("CHILD OK {}", lcm.url());
+        return;
+    }
+    let url = common::unique_lcm_url();
+    let exe = std::env::current_exe().expect("current_exe");
+    let mut cmd = std::process::Command::new(exe);
+    cmd.args(["--exact", "none_uses_lcm_default_url", "--nocapture"])
+        .env(CHILD, "1")
+        .env("LCM_DEFAULT_URL", &url);
+    let mut child = common::ChildGuard::spawn("env-child", cmd).expect("spawn");
+    child.expect_success(WAIT).unwrap_or_else(|e| panic!("{e}"));
+    assert!(
+        child.log().contains(&format!("CHILD OK {url}")),
+        "{}",
+        child.log_report()
+    );
+    // And a URL without a port in the variable is rejected like an argument.
+    let mut cmd = std::process::Command::new(std::env::current_exe().expect("current_exe"));
+    cmd.args(["--exact", "none_uses_lcm_default_url"])
+        .env(CHILD, "1")
+        .env("LCM_DEFAULT_URL", "udpm://239.255.76.67?ttl=0");
+    let mut child = common::ChildGuard::spawn("env-child-bad", cmd).expect("spawn");
+    let status = child.wait_timeout(WAIT).expect("child exits");
+    assert!(!status.success(), "{}", child.log_report());
+    assert!(
+        child.log().contains("must name its port"),
+        "{}",
+        child.log_report()
+    );
+}
