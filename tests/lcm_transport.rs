@@ -216,14 +216,20 @@ fn bad_channel_names_are_errors() {
     }
 }
 
+/// An in-process LCM (liblcm's `memq://` provider): publishing queues synchronously, so
+/// counts do not depend on a receive thread's timing.
+fn memq() -> Lcm {
+    Lcm::new(Some("memq://")).expect("memq LCM")
+}
+
 #[test]
 fn drain_empties_the_queue() {
-    let mut lcm = lcm();
+    let mut lcm = memq();
     let inbox = lcm.subscribe::<Ping>("DRAIN").expect("subscribe");
     for seq in 0..10 {
         lcm.publish("DRAIN", &ping(seq)).expect("publish");
     }
-    settle();
+    assert_eq!(inbox.len(), 0, "nothing is delivered before handling");
     let handled = lcm.drain().expect("drain");
     assert_eq!(handled, 10);
     assert_eq!(inbox.len(), 10);
@@ -234,6 +240,21 @@ fn drain_empties_the_queue() {
     assert_eq!(lcm.drain().expect("drain"), 0);
     let seqs: Vec<i32> = std::iter::from_fn(|| inbox.pop()).map(|p| p.seq).collect();
     assert_eq!(seqs, (0..10).collect::<Vec<_>>(), "in order");
+}
+
+#[test]
+fn drain_over_udpm_handles_what_arrived() {
+    let mut lcm = lcm();
+    let inbox = lcm.subscribe::<Ping>("DRAIN_UDPM").expect("subscribe");
+    for seq in 0..10 {
+        lcm.publish("DRAIN_UDPM", &ping(seq)).expect("publish");
+    }
+    settle();
+    let handled = lcm.drain().expect("drain");
+    // Normally all 10 have arrived after settle(); under heavy load the rest follow.
+    assert_eq!(handled, inbox.len());
+    assert_eq!(handle_until(&mut lcm, &inbox, 10), 10);
+    assert_eq!(inbox.received(), 10);
 }
 
 #[test]
@@ -248,6 +269,11 @@ fn queue_capacity_bounds_unhandled_messages() {
         lcm.publish("CAP_DEFAULT", &ping(seq)).expect("publish");
     }
     settle();
+    assert_eq!(
+        handle_until(&mut lcm, &default, 20),
+        20,
+        "default capacity (30) holds 20"
+    );
     lcm.drain().expect("drain");
     let small_seqs: Vec<i32> = std::iter::from_fn(|| small.pop()).map(|p| p.seq).collect();
     // liblcm 1.3.1 drops the newest when a subscription's queue is full (it lets
@@ -258,34 +284,49 @@ fn queue_capacity_bounds_unhandled_messages() {
         "capacity 5 keeps the first 5"
     );
     assert_eq!(small.received(), 5);
-    assert_eq!(small.overflowed(), 1, "the one extra liblcm let through");
+    // Exactly 1 (the one extra liblcm lets through) when everything arrived before the
+    // first handle; more only if handling overlapped the arrivals. Without liblcm's
+    // capacity all 15 extra would reach the inbox.
+    assert!(
+        (1..15).contains(&small.overflowed()),
+        "overflowed {}",
+        small.overflowed()
+    );
     assert_eq!(default.overflowed(), 0);
-    assert_eq!(default.len(), 20, "the default capacity (30) holds all 20");
+    assert_eq!(default.dropped(), 0);
 }
 
 #[test]
 fn full_inbox_drops_the_newest() {
-    let mut lcm = lcm();
+    // memq ignores liblcm's queue capacity, so this exercises the inbox's own.
+    let mut lcm = memq();
     let inbox = lcm
         .subscribe_with_capacity::<Ping>("OVERFLOW", 3)
         .expect("subscribe");
-    for seq in 0..3 {
+    for seq in 0..5 {
         lcm.publish("OVERFLOW", &ping(seq)).expect("publish");
     }
-    assert_eq!(handle_until(&mut lcm, &inbox, 3), 3);
-    lcm.publish("OVERFLOW", &ping(3)).expect("publish");
-    let deadline = Instant::now() + WAIT;
-    while inbox.overflowed() == 0 && Instant::now() < deadline {
-        lcm.handle_timeout(Duration::from_millis(20))
-            .expect("handle");
-    }
-    assert_eq!(inbox.overflowed(), 1);
+    assert_eq!(lcm.drain().expect("drain"), 5);
+    assert_eq!((inbox.received(), inbox.overflowed()), (3, 2));
     let (latest, skipped) = inbox.pop_latest().expect("latest");
-    assert_eq!((latest.seq, skipped), (2, 2));
+    assert_eq!((latest.seq, skipped), (2, 2), "the first 3 were kept");
     assert!(inbox.is_empty());
     // Once there is room again, new messages are queued.
-    lcm.publish("OVERFLOW", &ping(4)).expect("publish");
-    assert_eq!(lcm.wait_for(&inbox, WAIT).expect("wait_for"), Some(ping(4)));
+    lcm.publish("OVERFLOW", &ping(5)).expect("publish");
+    assert_eq!(lcm.wait_for(&inbox, WAIT).expect("wait_for"), Some(ping(5)));
+}
+
+#[test]
+fn capacity_zero_is_unbounded() {
+    let mut lcm = memq();
+    let inbox = lcm
+        .subscribe_with_capacity::<Ping>("UNBOUNDED", 0)
+        .expect("subscribe");
+    for seq in 0..100 {
+        lcm.publish("UNBOUNDED", &ping(seq)).expect("publish");
+    }
+    assert_eq!(lcm.drain().expect("drain"), 100);
+    assert_eq!((inbox.len(), inbox.overflowed()), (100, 0));
 }
 
 #[test]
