@@ -508,3 +508,32 @@ fn none_uses_lcm_default_url() {
         child.log_report()
     );
 }
+
+#[test]
+fn handle_until_waits_on_several_inboxes() {
+    let mut lcm = lcm();
+    let a = lcm.subscribe::<Ping>("MULTI_A").expect("subscribe");
+    let b = lcm.subscribe::<Ping>("MULTI_B").expect("subscribe");
+    lcm.publish("MULTI_B", &ping(2)).expect("publish");
+    let got = lcm
+        .handle_until(WAIT, || !a.is_empty() || !b.is_empty())
+        .expect("handle_until");
+    assert!(got);
+    assert_eq!((a.pop(), b.pop_all()), (None, vec![ping(2)]));
+    let start = Instant::now();
+    let got = lcm
+        .handle_until(Duration::from_millis(100), || !a.is_empty())
+        .expect("handle_until");
+    assert!(!got && start.elapsed() >= Duration::from_millis(95));
+}
+
+#[test]
+fn huge_timeouts_do_not_overflow() {
+    let mut lcm = memq();
+    let inbox = lcm.subscribe::<Ping>("HUGE").expect("subscribe");
+    lcm.publish("HUGE", &ping(1)).expect("publish");
+    assert_eq!(
+        lcm.wait_for(&inbox, Duration::MAX).expect("wait_for"),
+        Some(ping(1))
+    );
+}

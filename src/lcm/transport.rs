@@ -40,6 +40,7 @@ use std::os::fd::RawFd;
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::ptr::NonNull;
 use std::rc::Rc;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use super::ffi;
@@ -159,7 +160,8 @@ impl<T> InboxState<T> {
 /// filling.
 pub struct Inbox<T> {
     id: u64,
-    owner: usize,
+    /// The `Lcm::instance` that owns the subscription.
+    owner: u64,
     channel: Rc<str>,
     state: Rc<RefCell<InboxState<T>>>,
 }
@@ -250,6 +252,16 @@ impl<T> Inbox<T> {
         self.state.borrow().overflowed
     }
 
+    /// Pops every queued message, oldest first.
+    pub fn pop_all(&self) -> Vec<T> {
+        self.state
+            .borrow_mut()
+            .queue
+            .drain(..)
+            .map(|r| r.msg)
+            .collect()
+    }
+
     /// The channel (or pattern) this inbox was subscribed with.
     pub fn channel(&self) -> &str {
         &self.channel
@@ -308,9 +320,13 @@ unsafe extern "C" fn on_message(
     }));
 }
 
+/// Distinguishes `Lcm` instances (a freed `lcm_t` address can be reused).
+static NEXT_INSTANCE: AtomicU64 = AtomicU64::new(0);
+
 /// An LCM instance (one `lcm_t`). Not `Send`: use it from the thread that created it.
 pub struct Lcm {
     raw: NonNull<ffi::lcm_t>,
+    instance: u64,
     url: String,
     subs: HashMap<u64, Subscription>,
     next_id: u64,
@@ -419,6 +435,7 @@ impl Lcm {
         let raw = NonNull::new(raw).ok_or_else(|| LcmError::Create { url: url.clone() })?;
         Ok(Lcm {
             raw,
+            instance: NEXT_INSTANCE.fetch_add(1, Ordering::Relaxed),
             url,
             subs: HashMap::new(),
             next_id: 0,
@@ -538,11 +555,15 @@ impl Lcm {
         capacity: usize,
         decode: fn(&[u8]) -> Result<T, DecodeError>,
     ) -> Result<Inbox<T>, LcmError> {
-        self.subscribe_inner(
-            label,
-            pattern,
-            capacity,
-            move |state, channel, data, t| match decode(data) {
+        self.subscribe_inner(label, pattern, capacity, move |state, channel, data, t| {
+            // A decoder must not panic; if one ever does, the message counts as dropped.
+            let decoded = catch_unwind(|| decode(data)).unwrap_or_else(|_| {
+                Err(DecodeError::Invalid {
+                    field: "<message>",
+                    why: "the decoder panicked".to_string(),
+                })
+            });
+            match decoded {
                 Ok(msg) => state.push(Received {
                     msg,
                     channel: channel.to_string(),
@@ -552,8 +573,8 @@ impl Lcm {
                     state.dropped += 1;
                     state.last_error = Some(e);
                 }
-            },
-        )
+            }
+        })
     }
 
     fn subscribe_inner<T: 'static>(
@@ -622,14 +643,10 @@ impl Lcm {
         );
         Ok(Inbox {
             id,
-            owner: self.owner_tag(),
+            owner: self.instance,
             channel,
             state,
         })
-    }
-
-    fn owner_tag(&self) -> usize {
-        self.raw.as_ptr() as usize
     }
 
     /// Ends a subscription. Its inbox keeps the messages already queued.
@@ -637,7 +654,7 @@ impl Lcm {
         let not_subscribed = || LcmError::NotSubscribed {
             channel: inbox.channel.to_string(),
         };
-        if inbox.owner != self.owner_tag() {
+        if inbox.owner != self.instance {
             return Err(not_subscribed());
         }
         let sub = self.subs.remove(&inbox.id).ok_or_else(not_subscribed)?;
@@ -678,6 +695,34 @@ impl Lcm {
         Ok(n)
     }
 
+    /// Handles messages until `done()` holds or `timeout` has passed; returns whether
+    /// `done()` held. `done` is checked before waiting, after each message and once more
+    /// after a final non-blocking drain at the deadline. For loops that wait on several
+    /// inboxes: `lcm.handle_until(t, || !state.is_empty() || !episode.is_empty())`.
+    pub fn handle_until(
+        &mut self,
+        timeout: Duration,
+        mut done: impl FnMut() -> bool,
+    ) -> Result<bool, LcmError> {
+        // A timeout too large for an Instant means: no deadline.
+        let deadline = Instant::now().checked_add(timeout);
+        loop {
+            if done() {
+                return Ok(true);
+            }
+            let left = match deadline {
+                Some(d) => d.saturating_duration_since(Instant::now()),
+                None => Duration::from_secs(3600),
+            };
+            if left.is_zero() {
+                // One last non-blocking look: a message may have arrived meanwhile.
+                self.drain()?;
+                return Ok(done());
+            }
+            self.handle_timeout(left)?;
+        }
+    }
+
     /// Handles messages until `inbox` has one or `timeout` has passed; pops and returns
     /// that message (the oldest queued one), or `None` on timeout.
     pub fn wait_for<T>(
@@ -685,19 +730,8 @@ impl Lcm {
         inbox: &Inbox<T>,
         timeout: Duration,
     ) -> Result<Option<T>, LcmError> {
-        let deadline = Instant::now() + timeout;
-        loop {
-            if let Some(msg) = inbox.pop() {
-                return Ok(Some(msg));
-            }
-            let left = deadline.saturating_duration_since(Instant::now());
-            if left.is_zero() {
-                // One last non-blocking look: a message may have arrived meanwhile.
-                self.drain()?;
-                return Ok(inbox.pop());
-            }
-            self.handle_timeout(left)?;
-        }
+        self.handle_until(timeout, || !inbox.is_empty())?;
+        Ok(inbox.pop())
     }
 
     /// A file descriptor that becomes readable when a message is waiting, for `poll`.
