@@ -6,20 +6,31 @@
 //! process loops keep their state in plain locals and no closure captures it. Messages
 //! that fail to decode are dropped and counted ([`Inbox::dropped`]), never a panic.
 //!
+//! A process loop, in short:
+//!
 //! ```no_run
 //! use std::time::Duration;
-//! use mbmpc::lcm::{Lcm, RawMessage};
+//! use mbmpc::lcm::Lcm;
+//! use mbmpc::msg::{robot_command_t, robot_state_t};
 //!
 //! # fn main() -> Result<(), mbmpc::lcm::LcmError> {
-//! let mut lcm = Lcm::new(Some("udpm://239.255.76.67:7667?ttl=0"))?;
-//! let inbox = lcm.subscribe_raw("EXAMPLE")?;
-//! lcm.publish_raw("EXAMPLE", b"hello")?;
-//! if let Some(RawMessage { channel, data, .. }) = lcm.wait_for(&inbox, Duration::from_secs(1))? {
-//!     println!("{channel}: {} bytes", data.len());
+//! // LCM_DEFAULT_URL if set, else udpm://239.255.76.67:7667?ttl=0.
+//! let mut lcm = Lcm::new(None)?;
+//! let states = lcm.subscribe::<robot_state_t>("MBMPC_STATE")?;
+//! for _ in 0..100 {
+//!     let Some(state) = lcm.wait_for(&states, Duration::from_millis(500))? else {
+//!         eprintln!("no state within 500 ms ({} undecodable so far)", states.dropped());
+//!         continue;
+//!     };
+//!     let command = robot_command_t { seq: state.seq, ..Default::default() };
+//!     lcm.publish("MBMPC_COMMAND", &command)?;
 //! }
 //! # Ok(())
 //! # }
 //! ```
+//!
+//! Several inboxes: `lcm.handle_until(timeout, || !a.is_empty() || !b.is_empty())`, or
+//! `poll` on [`Lcm::fileno`] and [`Lcm::drain`]; raw bytes: [`Lcm::subscribe_raw`].
 //!
 //! liblcm 1.3.1 facts this module works around or exposes:
 //! - a `udpm://` URL must name its port, or creation fails its self test after 10 s; we
@@ -244,10 +255,10 @@ impl<T> Inbox<T> {
         self.state.borrow().received
     }
 
-    /// Messages decoded but discarded because the inbox was full. Like liblcm's own
-    /// queue in front of it, a full inbox drops the newest message; liblcm 1.3.1 lets up
-    /// to capacity + 1 messages through its queue, so this counts at least one of them
-    /// whenever liblcm's queue overflowed too (liblcm's own drops are not counted).
+    /// Messages decoded but discarded because the inbox was full (the newest is dropped,
+    /// like liblcm's queue in front of it does). What liblcm itself drops never reaches
+    /// us and is not counted; as 1.3.1 lets capacity + 1 through its queue, a nonzero
+    /// count here usually means liblcm dropped some too.
     pub fn overflowed(&self) -> u64 {
         self.state.borrow().overflowed
     }
