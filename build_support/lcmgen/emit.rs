@@ -492,6 +492,7 @@ fn emit_struct(
     let _ = writeln!(out, "{ind}}}\n");
 
     // Field: the body without fingerprint, used for nesting.
+    let _ = writeln!(out, "{ind}#[allow(unused_variables)]");
     let _ = writeln!(out, "{ind}impl {CODEC}::Field for {name} {{");
     let _ = writeln!(
         out,
