@@ -393,7 +393,7 @@ impl Config {
             return Err(("task.steps".into(), "episodes need at least one step".into()));
         }
         if let Some(url) = &self.lcm.url {
-            crate::lcm::transport::check_url(url).map_err(|e| ("lcm.url".to_string(), e.to_string()))?;
+            crate::lcm::transport::validate_url(url).map_err(|e| ("lcm.url".to_string(), e.to_string()))?;
         }
         Ok(())
     }

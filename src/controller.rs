@@ -44,7 +44,7 @@ impl Controller {
         let cost = Cost::new(&config.cost, n, m)?;
         let lo: Vec<f32> = config.task.action_low.iter().map(|&v| v as f32).collect();
         let hi: Vec<f32> = config.task.action_high.iter().map(|&v| v as f32).collect();
-        let planner = planner::build(&config.planner, n, m, &lo, &hi, config.experiment.seed)?;
+        let planner = planner::build(&config.planner, &lo, &hi, config.experiment.seed)?;
         Ok(Controller {
             config: config.clone(),
             cost,
@@ -167,7 +167,7 @@ impl Controller {
             *d = *s as f32;
         }
         match self.planner.plan(model, &self.cost, &self.x32) {
-            Ok(plan) if !plan.fallback => Action {
+            Ok(plan) if plan.fallback.is_none() => Action {
                 u: plan.action.iter().map(|&v| v as f64).collect(),
                 policy: PolicyKind::Mpc.code(),
                 predicted_cost: plan.predicted_cost as f64,

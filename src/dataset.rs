@@ -217,7 +217,8 @@ pub fn to_transitions(rows: &[Row], state_dim: usize, action_dim: usize) -> Tran
             let x: Vec<f32> = r.x.iter().map(|&v| v as f32).collect();
             let u: Vec<f32> = r.u.iter().map(|&v| v as f32).collect();
             let xn: Vec<f32> = r.x_next.iter().map(|&v| v as f32).collect();
-            t.push(&x, &u, &xn, r.iteration);
+            // Rows of the wrong width were rejected when read; push only checks that again.
+            let _ = t.push(&x, &u, &xn, r.iteration);
         }
     }
     t

@@ -22,11 +22,9 @@ pub fn train_to_file(config: &Config, data: &Path, out: &Path, iteration: i32) -
     let n = config.state_dim();
     let m = config.action_dim();
     let rows = dataset::read_rows(data, n, m)?;
-    let mut t = dataset::to_transitions(&rows, n, m);
-    if let Some(w) = config.model.window_iterations {
-        t = t.window(w);
-    }
-    if t.len() == 0 {
+    // train() keeps only the configured window of recent iterations.
+    let t = dataset::to_transitions(&rows, n, m);
+    if t.is_empty() {
         anyhow::bail!("{}: no usable transitions to train on", data.display());
     }
     let (model, report) = train(&t, &config.model, train_seed(config, iteration))
@@ -34,7 +32,8 @@ pub fn train_to_file(config: &Config, data: &Path, out: &Path, iteration: i32) -
     if let Some(dir) = out.parent() {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
-    crate::model::file::save(&model, &report, iteration, out)
+    let meta = crate::model::ModelMeta::new(&report, iteration, train_seed(config, iteration), &config.model);
+    crate::model::file::save(out, &model, &meta)
         .with_context(|| format!("writing model {}", out.display()))?;
     let hash = crate::model::file::file_sha256(out)
         .with_context(|| format!("hashing {}", out.display()))?;
@@ -48,7 +47,7 @@ pub fn run(config: &Config, data: &Path, out: &Path, iteration: i32, publish: bo
         "train: iteration {iteration}: {} samples, train loss {:.3e}, validation loss {:.3e}, {:.1} s -> {}",
         report.samples,
         report.train_loss,
-        report.val_loss,
+        report.val_loss.unwrap_or(f32::NAN),
         report.seconds,
         abs.display()
     );
@@ -61,7 +60,7 @@ pub fn run(config: &Config, data: &Path, out: &Path, iteration: i32, publish: bo
             content_hash: hash,
             samples: report.samples as i64,
             train_loss: report.train_loss as f64,
-            val_loss: report.val_loss as f64,
+            val_loss: report.val_loss.map_or(f64::NAN, f64::from),
             status: model_update_t::STATUS_NEW,
             message: String::new(),
         };

@@ -275,6 +275,26 @@ impl Bounds {
 }
 
 /// Builds the configured planner for the bounds, seeded.
+impl PlannerConfig {
+    /// The planning horizon H, steps.
+    pub fn horizon(&self) -> usize {
+        match self {
+            PlannerConfig::RandomShooting { horizon, .. }
+            | PlannerConfig::Cem { horizon, .. }
+            | PlannerConfig::Gradient { horizon, .. } => *horizon,
+        }
+    }
+    /// The `kind` key of this planner (`random_shooting`, `cem`, `gradient`).
+    pub fn kind_name(&self) -> &'static str {
+        match self {
+            PlannerConfig::RandomShooting { .. } => "random_shooting",
+            PlannerConfig::Cem { .. } => "cem",
+            PlannerConfig::Gradient { .. } => "gradient",
+        }
+    }
+}
+
+/// Builds the configured planner for actions within `lo..=hi`.
 pub fn build(
     cfg: &PlannerConfig,
     lo: &[f32],

@@ -67,7 +67,7 @@ pub fn run(config: &Config) -> Result<()> {
             while let Some(ctl) = episodes.pop() {
                 match ctl.action {
                     episode_control_t::ACTION_RESET => {
-                        plant.reset(stream_seed(ctl.seed as u64, Stream::InitialState))?;
+                        plant.reset(stream_seed(ctl.seed as u64, Stream::InitialState));
                         let now = Instant::now();
                         let ep = Episode {
                             iteration: ctl.iteration,
@@ -212,7 +212,7 @@ fn advance(plant: &mut Plant, ep: &mut Episode, u: &[f64], config: &Config) -> i
     let now = Instant::now();
     ep.sent = now;
     ep.first_sent = now;
-    let x = plant.state_vector(&plant.observe());
+    let x = crate::sim::plant::state_vector(&plant.observe());
     if ep.seq >= ep.steps || config.task.terminated(&x) {
         robot_state_t::STATUS_DONE
     } else {
