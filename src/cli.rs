@@ -55,7 +55,7 @@ pub enum Cmd {
     /// Runs a whole experiment (thesis Algorithm 1) as child processes.
     Run {
         config: PathBuf,
-        /// Run directory. Default runs/<task>-<planner>-seed<seed>.
+        /// Run directory. Default runs/<task>-<planner>-seed<seed>-<UTC time>.
         #[arg(long)]
         out: Option<PathBuf>,
         #[arg(long = "set", value_name = "KEY=VALUE")]

@@ -210,14 +210,21 @@ impl Logger {
 }
 
 pub fn run(config: &Config, out_dir: &Path) -> Result<()> {
+    use crate::lcm::transport::escape_channel;
+    use crate::lcm::LcmMessage;
     let mut logger = Logger::open(config, out_dir)?;
     let mut lcm = proc::open_lcm(config)?;
     let ch = config.lcm.channels();
-    let episodes = lcm.subscribe::<episode_control_t>(&ch.episode)?;
-    let states = lcm.subscribe_with_capacity::<robot_state_t>(&ch.state, 1000)?;
-    let commands = lcm.subscribe_with_capacity::<robot_command_t>(&ch.command, 1000)?;
+    // One inbox for the three channels, so that messages are handled in arrival order
+    // (a command always arrives after the state it answers and before the next state).
+    let pattern = format!(
+        "({}|{}|{})",
+        escape_channel(&ch.episode),
+        escape_channel(&ch.state),
+        escape_channel(&ch.command)
+    );
+    let inbox = lcm.subscribe_raw_pattern(&pattern, 10_000)?;
     let mut hb = Heartbeat::start(&lcm, &ch, "log");
-    let mut seen_dropped = 0u64;
     let result = (|| -> Result<()> {
         loop {
             if proc::stopping() {
@@ -226,27 +233,35 @@ pub fn run(config: &Config, out_dir: &Path) -> Result<()> {
             lcm.handle_timeout(Duration::from_millis(20))?;
             lcm.drain()?;
             hb.tick(&lcm);
-            let dropped = states.dropped() + commands.dropped() + episodes.dropped();
-            logger.dropped += (dropped - seen_dropped) as i32;
-            seen_dropped = dropped;
             let mut shutdown = false;
-            while let Some(ctl) = episodes.pop() {
-                if ctl.action == episode_control_t::ACTION_SHUTDOWN {
-                    shutdown = true;
+            while let Some(raw) = inbox.pop() {
+                let data = &raw.data;
+                if raw.channel == ch.state {
+                    match robot_state_t::decode(data) {
+                        Ok(st) => {
+                            if let Some(report) = logger.on_state(&st)? {
+                                lcm.publish(&ch.report, &report)?;
+                            }
+                        }
+                        Err(_) => logger.dropped += 1,
+                    }
+                } else if raw.channel == ch.command {
+                    match robot_command_t::decode(data) {
+                        Ok(cmd) => logger.on_command(cmd),
+                        Err(_) => logger.dropped += 1,
+                    }
+                } else {
+                    match episode_control_t::decode(data) {
+                        Ok(ctl) => {
+                            shutdown |= ctl.action == episode_control_t::ACTION_SHUTDOWN;
+                            logger.on_episode(&ctl);
+                        }
+                        Err(_) => logger.dropped += 1,
+                    }
                 }
-                logger.on_episode(&ctl);
             }
-            // Commands first: command k is always sent before state k+1.
-            while let Some(cmd) = commands.pop() {
-                logger.on_command(cmd);
-            }
-            while let Some(st) = states.pop() {
-                if let Some(report) = logger.on_state(&st)? {
-                    lcm.publish(&ch.report, &report)?;
-                }
-                while let Some(cmd) = commands.pop() {
-                    logger.on_command(cmd);
-                }
+            if inbox.overflowed() > 0 {
+                anyhow::bail!("log: {} messages lost to a full queue", inbox.overflowed());
             }
             if shutdown {
                 return Ok(());
@@ -254,4 +269,73 @@ pub fn run(config: &Config, out_dir: &Path) -> Result<()> {
         }
     })();
     proc::report_errors(&lcm, &hb, result)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn state(seq: i64, status: i8, theta: f64) -> robot_state_t {
+        robot_state_t {
+            seq,
+            iteration: 1,
+            episode: 0,
+            num_joints: 2,
+            joint_position: vec![0.0, theta],
+            joint_velocity: vec![0.0, 0.0],
+            joint_torque_measured: vec![0.0, 0.0],
+            status,
+            ..Default::default()
+        }
+    }
+    fn command(seq: i64, u: f64) -> robot_command_t {
+        robot_command_t {
+            seq,
+            iteration: 1,
+            episode: 0,
+            num_joints: 1,
+            joint_torque: vec![u],
+            compute_us: 1000,
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn pairs_counts_gaps_and_duplicates() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/cartpole-shooting.toml");
+        let cfg = crate::config::load(&path, &[]).unwrap().config;
+        let dir = tempfile::tempdir().unwrap();
+        let mut log = Logger::open(&cfg, dir.path()).unwrap();
+        log.on_episode(&episode_control_t {
+            iteration: 1,
+            episode: 0,
+            steps: 5,
+            ..Default::default()
+        });
+        let run = robot_state_t::STATUS_RUNNING;
+        assert!(log.on_state(&state(0, run, 0.1)).unwrap().is_none());
+        log.on_command(command(0, 1.0));
+        log.on_command(command(0, 1.0)); // re-sent: a duplicate
+        assert!(log.on_state(&state(1, run, 0.1)).unwrap().is_none());
+        assert!(log.on_state(&state(1, run, 0.1)).unwrap().is_none()); // duplicate state
+        log.on_command(command(1, 2.0));
+        // seq 2 and its command are lost: a gap; seq 3 cannot pair.
+        log.on_command(command(3, 3.0));
+        assert!(log.on_state(&state(3, run, 0.1)).unwrap().is_none());
+        log.on_command(command(3, 3.0));
+        let report = log
+            .on_state(&state(4, robot_state_t::STATUS_DONE, 0.2))
+            .unwrap()
+            .expect("report at DONE");
+        assert_eq!(report.rows_written, 2, "(0,1) and (3,4)");
+        assert_eq!(report.gaps, 1);
+        assert_eq!(report.duplicates, 3);
+        assert!((report.state_cost - (0.01 + 0.04)).abs() < 1e-12);
+        assert!((report.input_cost - (1.0 + 9.0)).abs() < 1e-12);
+        assert!(!report.success, "4 steps of 5");
+        let rows = crate::dataset::read_rows(&dir.path().join("dataset.csv"), 4, 1).unwrap();
+        assert_eq!(rows.len(), 2);
+        assert_eq!(rows[1].step, 3);
+        assert_eq!(rows[1].u, vec![3.0]);
+    }
 }

@@ -29,7 +29,7 @@ use crate::seeds::episode_seed;
 /// Options of `mbmpc run`.
 #[derive(Debug, Clone, Default)]
 pub struct RunOptions {
-    /// Run directory; default `runs/<task>-<planner>-<seed>`.
+    /// Run directory; default `runs/<task>-<planner>-seed<seed>-<UTC time>`.
     pub out: Option<PathBuf>,
     /// `key=value` overrides.
     pub sets: Vec<String>,
@@ -389,7 +389,13 @@ pub fn run(config_path: &Path, opts: &RunOptions) -> Result<RunSummary> {
     cfg.validate().map_err(|(k, w)| anyhow!("config {}: key `{k}`: {w}", config_path.display()))?;
     let dir = opts.out.clone().unwrap_or_else(|| {
         let kind = cfg.planner.kind_name();
-        PathBuf::from("runs").join(format!("{}-{}-seed{}", cfg.task.name, kind, cfg.experiment.seed))
+        PathBuf::from("runs").join(format!(
+            "{}-{}-seed{}-{}",
+            cfg.task.name,
+            kind,
+            cfg.experiment.seed,
+            utc_stamp()
+        ))
     });
     if dir.join("iterations.csv").exists() || dir.join("dataset.csv").exists() {
         bail!("{} already holds a run: choose another --out or remove it", dir.display());
@@ -530,6 +536,25 @@ fn run_loop(s: &mut Session, opts: &RunOptions) -> Result<(usize, Vec<IterationS
         println!("run finished in {:.1} s: {}", started.elapsed().as_secs_f64(), s.dir.display());
     }
     Ok((initial_successes, out))
+}
+
+/// The current UTC time as `YYYYmmdd-HHMMSS`.
+pub fn utc_stamp() -> String {
+    let secs = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs() as i64);
+    let (days, rem) = (secs.div_euclid(86_400), secs.rem_euclid(86_400));
+    // Civil date from days since 1970-01-01 (H. Hinnant's algorithm).
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = doy - (153 * mp + 2) / 5 + 1;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 };
+    let y = yoe + era * 400 + i64::from(m <= 2);
+    format!("{y:04}{m:02}{d:02}-{:02}{:02}{:02}", rem / 3600, rem % 3600 / 60, rem % 60)
 }
 
 fn mean_std(v: &[i64]) -> (f64, f64) {

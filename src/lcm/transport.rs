@@ -414,7 +414,8 @@ fn channel_cstring(channel: &str) -> Result<CString, LcmError> {
 }
 
 /// Escapes a channel name so that liblcm's GLib regex matches it literally.
-fn escape_channel(channel: &str) -> String {
+/// Escapes a channel name for use inside an LCM (GLib) channel regex.
+pub fn escape_channel(channel: &str) -> String {
     let mut out = String::with_capacity(channel.len() * 2);
     for c in channel.chars() {
         if c.is_ascii() && !c.is_ascii_alphanumeric() && c != '_' {

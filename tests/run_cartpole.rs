@@ -1,0 +1,274 @@
+//! `mbmpc run` on the cart-pole task as real child processes over isolated LCM (a port of
+//! each test's own, ttl=0; the suite runs inside scripts/netns-run.sh): learning happens,
+//! runs are deterministic, children never outlive the runner, a crashed child stops the
+//! run with its name, bad configs name the file and key.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::Duration;
+
+use common::{unique_lcm_url, wait_until, ChildGuard};
+
+fn repo() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn mbmpc() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_mbmpc"))
+}
+
+/// `mbmpc run CONFIG --out DIR --quiet` with the test's own LCM URL and extra overrides.
+fn run_cmd(config: &str, out: &Path, sets: &[&str]) -> Command {
+    let mut cmd = mbmpc();
+    cmd.arg("run")
+        .arg(repo().join("configs").join(config))
+        .arg("--out")
+        .arg(out)
+        .arg("--quiet")
+        .arg("--set")
+        .arg(format!("lcm.url=\"{}\"", unique_lcm_url()));
+    for s in sets {
+        cmd.arg("--set").arg(s);
+    }
+    cmd
+}
+
+fn read_csv(path: &Path) -> Vec<Vec<String>> {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    text.lines()
+        .skip(1)
+        .map(|l| l.split(',').map(str::to_string).collect())
+        .collect()
+}
+
+fn run_to_end(config: &str, out: &Path, sets: &[&str], timeout: Duration) {
+    let mut child = ChildGuard::spawn("run", run_cmd(config, out, sets)).expect("spawn mbmpc run");
+    if let Err(e) = child.expect_success(timeout) {
+        panic!("mbmpc run {config} failed: {e}\n{}", child.log_report());
+    }
+}
+
+/// A shortened run of each optimizer balances the pole in its last iteration.
+fn learns(config: &str) {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("run");
+    run_to_end(
+        config,
+        &out,
+        &["experiment.iterations=3", "experiment.episodes=3", "initial.episodes=30"],
+        Duration::from_secs(240),
+    );
+    let iters = read_csv(&out.join("iterations.csv"));
+    assert_eq!(iters.len(), 3, "three iterations in iterations.csv");
+    let last = iters.last().unwrap();
+    assert_eq!(last[1], "3", "episodes in the last iteration");
+    assert_eq!(last[2], "3", "every episode of the last iteration balances: {last:?}");
+    let state_cost: f64 = last[3].parse().unwrap();
+    assert!(state_cost <= 1e-3, "state cost {state_cost} > 1e-3");
+    // Every episode's rows are in the data set, each once.
+    let episodes = read_csv(&out.join("episodes.csv"));
+    assert_eq!(episodes.len(), 30 + 3 * 3);
+    let rows: usize = episodes.iter().map(|e| e[4].parse::<usize>().unwrap()).sum();
+    let data = read_csv(&out.join("dataset.csv"));
+    assert_eq!(data.len(), rows, "dataset rows = rows reported by the logger");
+    for e in &episodes {
+        assert_eq!(&e[12..15], &["0", "0", "0"], "no gaps, duplicates or drops: {e:?}");
+    }
+    for it in 1..=3 {
+        assert!(out.join(format!("models/model-{it:03}.json")).exists());
+    }
+    assert!(out.join("config.toml").exists());
+    for log in ["sim", "log", "control", "train"] {
+        assert!(out.join(format!("logs/{log}.log")).exists(), "logs/{log}.log");
+    }
+}
+
+#[test]
+fn shooting_learns_to_balance() {
+    learns("cartpole-shooting.toml");
+}
+
+#[test]
+fn cem_learns_to_balance() {
+    learns("cartpole-cem.toml");
+}
+
+#[test]
+fn gradient_learns_to_balance() {
+    learns("cartpole-gradient.toml");
+}
+
+/// The same config and seed in lock-step mode give a byte-identical dataset.csv.
+#[test]
+fn same_seed_same_dataset() {
+    let dir = tempfile::tempdir().unwrap();
+    let sets = ["experiment.iterations=2", "experiment.episodes=2", "initial.episodes=10"];
+    let a = dir.path().join("a");
+    let b = dir.path().join("b");
+    let c = dir.path().join("c");
+    run_to_end("cartpole-cem.toml", &a, &sets, Duration::from_secs(120));
+    run_to_end("cartpole-cem.toml", &b, &sets, Duration::from_secs(120));
+    let mut other = sets.to_vec();
+    other.push("experiment.seed=2");
+    run_to_end("cartpole-cem.toml", &c, &other, Duration::from_secs(120));
+    let da = std::fs::read(a.join("dataset.csv")).unwrap();
+    let db = std::fs::read(b.join("dataset.csv")).unwrap();
+    let dc = std::fs::read(c.join("dataset.csv")).unwrap();
+    assert!(da.len() > 10_000);
+    assert!(da == db, "two runs with the same seed wrote different data sets");
+    assert!(da != dc, "another seed wrote the same data set");
+    let ma = std::fs::read(a.join("models/model-002.json")).unwrap();
+    let mb = std::fs::read(b.join("models/model-002.json")).unwrap();
+    // Model files differ only in their creation time stamp.
+    let strip = |m: &[u8]| -> String {
+        String::from_utf8_lossy(m)
+            .lines()
+            .filter(|l| !l.contains("created_utime") && !l.contains("seconds"))
+            .collect()
+    };
+    assert_eq!(strip(&ma), strip(&mb));
+}
+
+/// The pids of a process's children.
+fn children_of(pid: u32) -> Vec<u32> {
+    let path = format!("/proc/{pid}/task/{pid}/children");
+    std::fs::read_to_string(path)
+        .unwrap_or_default()
+        .split_whitespace()
+        .filter_map(|s| s.parse().ok())
+        .collect()
+}
+
+fn alive(pid: u32) -> bool {
+    // A zombie has exited; only a running or sleeping process counts.
+    match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
+        Ok(stat) => !stat
+            .rsplit(')')
+            .next()
+            .is_some_and(|rest| rest.trim_start().starts_with('Z')),
+        Err(_) => false,
+    }
+}
+
+/// Starts a long run and waits until its three children are up and an episode ran.
+fn long_run(out: &Path) -> (ChildGuard, Vec<u32>) {
+    let mut cmd = run_cmd("cartpole-shooting.toml", out, &["experiment.iterations=1000", "initial.episodes=100000"]);
+    cmd.arg("--set").arg("lcm.command_timeout_ms=100000");
+    let run = ChildGuard::spawn("run", cmd).expect("spawn mbmpc run");
+    let pid = run.id();
+    let mut kids = Vec::new();
+    let up = wait_until(Duration::from_secs(60), || {
+        kids = children_of(pid);
+        kids.len() >= 3 && out.join("episodes.csv").exists()
+    });
+    assert!(up, "children did not start: {kids:?}\n{}", run.log_report());
+    (run, kids)
+}
+
+fn signal(pid: u32, sig: i32) {
+    // SAFETY: sending a signal to a pid this test started.
+    unsafe {
+        libc::kill(pid as i32, sig);
+    }
+}
+
+#[test]
+fn no_orphans_after_sigint() {
+    let dir = tempfile::tempdir().unwrap();
+    let (mut run, kids) = long_run(&dir.path().join("run"));
+    signal(run.id(), libc::SIGINT);
+    let status = run.wait_timeout(Duration::from_secs(20));
+    assert!(status.is_some(), "runner did not exit after SIGINT");
+    assert!(!status.unwrap().success(), "an interrupted run reports failure");
+    assert!(
+        wait_until(Duration::from_secs(10), || kids.iter().all(|&k| !alive(k))),
+        "children outlived the runner: {kids:?}"
+    );
+    assert!(run.log().contains("interrupted"), "{}", run.log_report());
+}
+
+#[test]
+fn no_orphans_after_sigkill() {
+    let dir = tempfile::tempdir().unwrap();
+    let (mut run, kids) = long_run(&dir.path().join("run"));
+    signal(run.id(), libc::SIGKILL);
+    assert!(run.wait_timeout(Duration::from_secs(10)).is_some());
+    assert!(
+        wait_until(Duration::from_secs(10), || kids.iter().all(|&k| !alive(k))),
+        "children outlived a SIGKILLed runner: {kids:?}"
+    );
+}
+
+#[test]
+fn crashed_child_stops_the_run_with_its_name() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("run");
+    let (mut run, kids) = long_run(&out);
+    let cmdline = |pid: u32| std::fs::read_to_string(format!("/proc/{pid}/cmdline")).unwrap_or_default();
+    let control = kids
+        .iter()
+        .copied()
+        .find(|&k| cmdline(k).split('\0').nth(1) == Some("control"))
+        .unwrap_or_else(|| panic!("no control child among {kids:?}"));
+    signal(control, libc::SIGKILL);
+    let status = run.wait_timeout(Duration::from_secs(30));
+    assert!(status.is_some_and(|s| !s.success()), "the run must stop with an error");
+    let log = run.log();
+    assert!(log.contains("control exited unexpectedly"), "{log}");
+    assert!(log.contains("control.log"), "the message names the child's log: {log}");
+    assert!(
+        wait_until(Duration::from_secs(10), || kids.iter().all(|&k| !alive(k))),
+        "children outlived the runner: {kids:?}"
+    );
+}
+
+#[test]
+fn config_errors_name_file_and_key() {
+    let dir = tempfile::tempdir().unwrap();
+    let src = std::fs::read_to_string(repo().join("configs/cartpole-cem.toml")).unwrap();
+    let bad = dir.path().join("bad.toml");
+    std::fs::write(&bad, src.replace("[experiment]", "[experiment]\nepisodez = 3")).unwrap();
+    let out = mbmpc()
+        .args(["run"])
+        .arg(&bad)
+        .arg("--out")
+        .arg(dir.path().join("r"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(err.contains("bad.toml") && err.contains("episodez"), "{err}");
+
+    let out = mbmpc()
+        .arg("run")
+        .arg(repo().join("configs/cartpole-cem.toml"))
+        .args(["--set", "planner.sampels=3", "--out"])
+        .arg(dir.path().join("r2"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(err.contains("cartpole-cem.toml") && err.contains("sampels"), "{err}");
+
+    let out = mbmpc()
+        .arg("run")
+        .arg(repo().join("configs/cartpole-cem.toml"))
+        .args(["--set", "lcm.url=\"udpm://239.255.76.67?ttl=0\"", "--out"])
+        .arg(dir.path().join("r3"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(err.contains("lcm.url"), "{err}");
+
+    let out = mbmpc()
+        .arg("run")
+        .arg(dir.path().join("missing.toml"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("missing.toml"), "{err}");
+    assert!(!dir.path().join("r").exists() || !dir.path().join("r/dataset.csv").exists());
+}
