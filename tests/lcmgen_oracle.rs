@@ -11,35 +11,11 @@ use mbmpc::msg;
 use rand::SeedableRng;
 use serde_json::{json, Value};
 use std::collections::HashMap;
-use std::path::Path;
-use std::process::Command;
-use std::time::Duration;
 
 /// Types whose lcm-gen 1.3.1 Python decoder is itself broken: `'>0x4h'` reads 0 bytes.
 const PYTHON_CANNOT_DECODE: &[&str] = &["lcmtest.hexdim_t"];
 
 const CASES_PER_TYPE: u64 = 6;
-
-fn oracle(py_dir: &Path, work: &Path, mode: &str, cases: &Value) -> Vec<Value> {
-    let inp = work.join(format!("{mode}_in.json"));
-    let outp = work.join(format!("{mode}_out.json"));
-    std::fs::write(&inp, serde_json::to_vec(cases).expect("json")).expect("write cases");
-    run(
-        Command::new("python3")
-            .arg(root().join("tests/lcmgen_support/oracle.py"))
-            .arg(mode)
-            .arg(&inp)
-            .arg(&outp)
-            .env("PYTHONPATH", py_dir)
-            .env("PYTHONDONTWRITEBYTECODE", "1"),
-        Duration::from_secs(60),
-    );
-    let text = std::fs::read_to_string(&outp).expect("oracle output");
-    match serde_json::from_str(&text).expect("oracle json") {
-        Value::Array(a) => a,
-        v => panic!("oracle output not a list: {v}"),
-    }
-}
 
 /// Hand-built values of the project types, fixed field by field in Rust.
 fn project_values() -> Vec<(&'static str, Vec<u8>, String)> {

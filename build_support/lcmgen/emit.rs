@@ -206,9 +206,9 @@ fn check(structs: &[Struct], types: &HashMap<String, &Struct>) -> Result<(), Str
     }
     // A struct may not contain itself through members without a variable dimension
     // (that type would have infinite size, in C as in Rust).
-    fn visit<'a>(
+    fn visit(
         name: &str,
-        types: &HashMap<String, &'a Struct>,
+        types: &HashMap<String, &Struct>,
         state: &mut HashMap<String, u8>,
         stack: &mut Vec<String>,
     ) -> Result<(), String> {

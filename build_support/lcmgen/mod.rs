@@ -32,6 +32,20 @@ pub use parse::{parse_str, Const, ConstValue, Dim, Member, Prim, Struct, Type};
 
 use std::path::Path;
 
+/// Every struct's full LCM name and fingerprint (what `FINGERPRINT` will be).
+pub fn fingerprints(structs: &[Struct]) -> Vec<(String, u64)> {
+    let types: std::collections::HashMap<String, &Struct> =
+        structs.iter().map(|s| (s.full_name(), s)).collect();
+    structs
+        .iter()
+        .map(|s| {
+            let n = s.full_name();
+            let fp = hash::fingerprint(&n, &types, &mut Vec::new());
+            (n, fp)
+        })
+        .collect()
+}
+
 /// How a file is named in error messages: relative to the crate root when it is under
 /// it (`lcmtypes/foo.lcm`), else as given.
 fn display_path(p: &Path) -> String {

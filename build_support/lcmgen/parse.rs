@@ -301,13 +301,15 @@ struct Parser<'a> {
     package: String,
 }
 
+/// A name usable in LCM and Rust: starts with `[A-Za-z_]` (lcm-gen's check, C locale),
+/// then letters, digits or `_` (non-ASCII letters allowed, as Rust allows them).
 fn is_ident(s: &str) -> bool {
     let mut cs = s.chars();
     match cs.next() {
         Some(c) if c.is_ascii_alphabetic() || c == '_' => {}
         _ => return false,
     }
-    cs.all(|c| c.is_ascii_alphanumeric() || c == '_')
+    cs.all(|c| c.is_alphanumeric() || c == '_')
 }
 
 /// C's `strtoll(s, &end, 0)` requiring the whole token to be consumed: optional sign,
@@ -521,7 +523,7 @@ impl<'a> Parser<'a> {
             return self.err(
                 tok.line,
                 format!(
-                    "invalid member name '{}': only [a-zA-Z0-9_] allowed",
+                    "invalid member name '{}': only letters, digits and _ allowed",
                     tok.text
                 ),
             );

@@ -72,8 +72,7 @@ impl<'a> Reader<'a> {
         min_size: usize,
         field: &'static str,
     ) -> Result<(), DecodeError> {
-        if min_size > 0 {
-            let fits = self.remaining() / min_size;
+        if let Some(fits) = self.remaining().checked_div(min_size) {
             if count > fits {
                 return Err(DecodeError::Truncated {
                     offset: self.pos,

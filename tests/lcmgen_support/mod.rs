@@ -373,9 +373,9 @@ impl Drop for KillOnDrop {
     }
 }
 
-/// Runs `cmd` to completion within `timeout`; returns stdout, panics with stderr on
-/// failure or timeout (the child is killed).
-pub fn run(cmd: &mut Command, timeout: Duration) -> String {
+/// Runs `cmd` to completion within `timeout` (the child is killed otherwise); returns
+/// whether it succeeded, its stdout and its stderr.
+pub fn run_status(cmd: &mut Command, timeout: Duration) -> (bool, String, String) {
     let desc = format!("{cmd:?}");
     let tmp = tempfile::tempdir().expect("tempdir");
     let out_p = tmp.path().join("stdout");
@@ -399,10 +399,14 @@ pub fn run(cmd: &mut Command, timeout: Duration) -> String {
     };
     let out = std::fs::read_to_string(&out_p).unwrap_or_default();
     let err = std::fs::read_to_string(&err_p).unwrap_or_default();
-    assert!(
-        status.success(),
-        "{desc} failed ({status}):\nstdout:\n{out}\nstderr:\n{err}"
-    );
+    (status.success(), out, err)
+}
+
+/// Like [`run_status`], but panics with the output unless the command succeeded.
+pub fn run(cmd: &mut Command, timeout: Duration) -> String {
+    let desc = format!("{cmd:?}");
+    let (ok, out, err) = run_status(cmd, timeout);
+    assert!(ok, "{desc} failed:\nstdout:\n{out}\nstderr:\n{err}");
     out
 }
 
@@ -424,7 +428,7 @@ pub fn lcm_gen_python(dir: &Path) {
                     .arg(&f),
                 Duration::from_secs(30),
             );
-            // lcm-gen 1.3.1 prints errors to stdout and still exits 0.
+            // lcm-gen 1.3.1 prints its errors on stdout.
             assert!(out.trim().is_empty(), "lcm-gen on {}: {out}", f.display());
         }
     }
@@ -434,4 +438,27 @@ pub fn lcm_gen_python(dir: &Path) {
 pub fn names<'a>(it: impl Iterator<Item = &'a str>) -> Vec<String> {
     let m: BTreeMap<String, ()> = it.map(|s| (s.to_string(), ())).collect();
     m.into_keys().collect()
+}
+
+/// Runs oracle.py `mode` over `cases` with lcm-gen's Python output in `py_dir` on the
+/// PYTHONPATH; `work` holds the JSON files.
+pub fn oracle(py_dir: &Path, work: &Path, mode: &str, cases: &Value) -> Vec<Value> {
+    let inp = work.join(format!("{mode}_in.json"));
+    let outp = work.join(format!("{mode}_out.json"));
+    std::fs::write(&inp, serde_json::to_vec(cases).expect("json")).expect("write cases");
+    run(
+        Command::new("python3")
+            .arg(root().join("tests/lcmgen_support/oracle.py"))
+            .arg(mode)
+            .arg(&inp)
+            .arg(&outp)
+            .env("PYTHONPATH", py_dir)
+            .env("PYTHONDONTWRITEBYTECODE", "1"),
+        Duration::from_secs(60),
+    );
+    let text = std::fs::read_to_string(&outp).expect("oracle output");
+    match serde_json::from_str(&text).expect("oracle json") {
+        Value::Array(a) => a,
+        v => panic!("oracle output not a list: {v}"),
+    }
 }

@@ -3,6 +3,7 @@ encodes values given as JSON, reports fingerprints, and decodes bytes back to JS
 
 usage: oracle.py encode IN.json OUT.json   # [{type, value}] -> [{type, fingerprint, bytes}]
        oracle.py decode IN.json OUT.json   # [{type, bytes}] -> [{type, value, reencoded}|{type, error}]
+       oracle.py fingerprint IN.json OUT.json   # [{type}] -> [{type, fingerprint}]
 
 Floats travel as {"f": hex of the IEEE-754 double bits}, structs as
 {"__struct": "pkg.name", "fields": {...}}.
@@ -56,7 +57,9 @@ def main():
     out = []
     for c in cases:
         cls = lcm_class(c["type"])
-        if mode == "encode":
+        if mode == "fingerprint":
+            out.append({"type": c["type"], "fingerprint": "%016x" % cls._get_hash_recursive([])})
+        elif mode == "encode":
             obj = from_json(c["value"])
             out.append({
                 "type": c["type"],
