@@ -320,3 +320,26 @@ fn generated_shapes() {
         "no nested types: the fingerprint is the rotated base hash"
     );
 }
+
+#[test]
+fn large_nested_messages_decode() {
+    // grid3[k][m][n] with n = 1: four million one-byte rows, i.e. more array elements
+    // than wire bytes; all of them are paid for by bytes, none may hit a budget.
+    let (k, m) = (127usize, 32767usize);
+    let a = lcmtest::arrays_t {
+        n: 1,
+        m: m as i16,
+        k: k as i8,
+        var1: vec![5],
+        mixed_vf: vec![[1.0, 2.0]],
+        mixed_fv: [vec![1; m], vec![2; m]],
+        grid: vec![vec![7; m]],
+        cube: [vec![[true, false, true]; k], vec![[false; 3]; k]],
+        names: vec![String::new(); k],
+        grid3: vec![vec![vec![-3]; m]; k],
+        ..Default::default()
+    };
+    let b = a.encode().expect("encode");
+    assert!(b.len() > k * m);
+    assert_eq!(lcmtest::arrays_t::decode(&b), Ok(a));
+}

@@ -41,9 +41,22 @@ fn ident(s: &str, what: &str, where_: &str) -> Result<String, String> {
     }
 }
 
+/// A comment from a .lcm file as Markdown text: `<`, `>`, `[`, `]` escaped so that
+/// rustdoc reads no HTML tags or links into it.
+fn doc_text(text: &str) -> String {
+    let mut s = String::with_capacity(text.len());
+    for c in text.chars() {
+        if matches!(c, '<' | '>' | '[' | ']') {
+            s.push('\\');
+        }
+        s.push(c);
+    }
+    s
+}
+
 fn doc_line(out: &mut String, indent: &str, text: &str) {
     for l in text.lines() {
-        let _ = writeln!(out, "{indent}/// {}", l.trim_end());
+        let _ = writeln!(out, "{indent}/// {}", doc_text(l.trim_end()));
     }
 }
 
@@ -431,7 +444,7 @@ fn emit_struct(
         let _ = write!(out, "{ind2}/// `{}`", member_decl(m));
         match &m.doc {
             Some(d) => {
-                let _ = writeln!(out, ": {}", d.lines().next().unwrap_or(""));
+                let _ = writeln!(out, ": {}", doc_text(d.lines().next().unwrap_or("")));
             }
             None => out.push('\n'),
         }
@@ -466,7 +479,7 @@ fn emit_struct(
         );
         match &c.doc {
             Some(d) => {
-                let _ = writeln!(out, ": {}", d.lines().next().unwrap_or(""));
+                let _ = writeln!(out, ": {}", doc_text(d.lines().next().unwrap_or("")));
             }
             None => out.push('\n'),
         }

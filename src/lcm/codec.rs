@@ -4,8 +4,9 @@
 
 use super::message::{DecodeError, EncodeError};
 
-/// Zero-wire-size elements (empty arrays, empty structs) a decode may create beyond one
-/// per buffer byte; bounds the memory a hostile count can make us allocate.
+/// Array elements of zero wire size (empty arrays, empty structs) one decode may create,
+/// beyond one per buffer byte: bounds what a hostile count can make us allocate.
+/// Elements that take bytes are bounded by the buffer itself.
 const ZERO_SIZE_BUDGET: usize = 1 << 16;
 
 /// A cursor over an encoded buffer. Every read is bounds checked.
@@ -13,7 +14,7 @@ const ZERO_SIZE_BUDGET: usize = 1 << 16;
 pub struct Reader<'a> {
     buf: &'a [u8],
     pos: usize,
-    /// Array elements still allowed (see [`ZERO_SIZE_BUDGET`]).
+    /// Zero-size array elements still allowed (see [`ZERO_SIZE_BUDGET`]).
     budget: usize,
 }
 
@@ -64,30 +65,30 @@ impl<'a> Reader<'a> {
         }
     }
 
-    /// Checks that `count` elements of at least `min_size` bytes each can be in the
-    /// rest of the buffer, and charges them to the element budget.
+    /// Checks that `count` elements of at least `min_size` bytes each fit in the rest
+    /// of the buffer. Elements of no wire size (empty arrays or structs) cannot be
+    /// checked that way; they are charged to a budget instead.
     fn reserve(
         &mut self,
         count: usize,
         min_size: usize,
         field: &'static str,
     ) -> Result<(), DecodeError> {
-        if let Some(fits) = self.remaining().checked_div(min_size) {
-            if count > fits {
-                return Err(DecodeError::Truncated {
-                    offset: self.pos,
-                    needed: count.saturating_mul(min_size) - self.remaining(),
-                });
-            }
-        }
-        if count > self.budget {
-            return Err(DecodeError::ArrayLength {
+        match self.remaining().checked_div(min_size) {
+            Some(fits) if count > fits => Err(DecodeError::Truncated {
+                offset: self.pos,
+                needed: count.saturating_mul(min_size) - self.remaining(),
+            }),
+            Some(_) => Ok(()),
+            None if count > self.budget => Err(DecodeError::ArrayLength {
                 field,
                 len: i64::try_from(count).unwrap_or(i64::MAX),
-            });
+            }),
+            None => {
+                self.budget -= count;
+                Ok(())
+            }
         }
-        self.budget -= count;
-        Ok(())
     }
 }
 
