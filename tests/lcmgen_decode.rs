@@ -343,3 +343,29 @@ fn large_nested_messages_decode() {
     assert!(b.len() > k * m);
     assert_eq!(lcmtest::arrays_t::decode(&b), Ok(a));
 }
+
+/// A chain of `depth` tree_t nodes, each with one child but the last.
+fn tree_chain(depth: usize) -> Vec<u8> {
+    let mut b = lcmtest::tree_t::fingerprint().to_be_bytes().to_vec();
+    for i in 0..depth {
+        b.extend((i as i32).to_be_bytes());
+        b.extend(i32::from(i + 1 < depth).to_be_bytes());
+    }
+    b
+}
+
+#[test]
+fn deep_recursion_is_bounded() {
+    let limit = mbmpc::lcm::codec::MAX_DEPTH;
+    let ok = lcmtest::tree_t::decode(&tree_chain(limit)).expect("depth at the limit");
+    assert_eq!(ok.encode().expect("encode"), tree_chain(limit));
+    assert_eq!(
+        lcmtest::tree_t::decode(&tree_chain(limit + 1)),
+        Err(DecodeError::TooDeep { limit })
+    );
+    // A hostile 8 MB chain fails fast instead of overflowing the stack.
+    assert_eq!(
+        lcmtest::tree_t::decode(&tree_chain(1 << 20)),
+        Err(DecodeError::TooDeep { limit })
+    );
+}

@@ -520,11 +520,13 @@ fn emit_struct(
         out,
         "{ind2}fn decode_field(r: &mut {CODEC}::Reader<'_>, _field: &'static str) -> {RESULT}<Self, crate::lcm::DecodeError> {{"
     );
+    let _ = writeln!(out, "{ind3}r.enter()?;");
     for m in &s.members {
         let base_ty = rust_base_type(&m.ty, &s.package)?;
         let e = decode_expr(m, 0, &base_ty, ctx);
         let _ = writeln!(out, "{ind3}let m_{} = {e}?;", m.name);
     }
+    let _ = writeln!(out, "{ind3}r.leave();");
     let _ = writeln!(out, "{ind3}{OK}(Self {{");
     for (m, f) in s.members.iter().zip(&fields) {
         let _ = writeln!(out, "{ind3}    {f}: m_{},", m.name);

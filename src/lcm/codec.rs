@@ -9,6 +9,10 @@ use super::message::{DecodeError, EncodeError};
 /// Elements that take bytes are bounded by the buffer itself.
 const ZERO_SIZE_BUDGET: usize = 1 << 16;
 
+/// Deepest nesting of structs a decode follows (only recursive types get near it): a
+/// hostile chain of a recursive type must not overflow the stack.
+pub const MAX_DEPTH: usize = 500;
+
 /// A cursor over an encoded buffer. Every read is bounds checked.
 #[derive(Debug)]
 pub struct Reader<'a> {
@@ -16,6 +20,8 @@ pub struct Reader<'a> {
     pos: usize,
     /// Zero-size array elements still allowed (see [`ZERO_SIZE_BUDGET`]).
     budget: usize,
+    /// Structs being decoded, outermost included.
+    depth: usize,
 }
 
 impl<'a> Reader<'a> {
@@ -24,7 +30,22 @@ impl<'a> Reader<'a> {
             buf,
             pos: 0,
             budget: buf.len().saturating_add(ZERO_SIZE_BUDGET),
+            depth: 0,
         }
+    }
+
+    /// Called by a generated struct decoder before its members (see [`MAX_DEPTH`]).
+    pub fn enter(&mut self) -> Result<(), DecodeError> {
+        if self.depth >= MAX_DEPTH {
+            return Err(DecodeError::TooDeep { limit: MAX_DEPTH });
+        }
+        self.depth += 1;
+        Ok(())
+    }
+
+    /// Called by a generated struct decoder after its members.
+    pub fn leave(&mut self) {
+        self.depth = self.depth.saturating_sub(1);
     }
 
     /// Bytes not yet read.

@@ -19,6 +19,8 @@ pub enum DecodeError {
     Trailing(usize),
     #[error("{field}: {why}")]
     Invalid { field: &'static str, why: String },
+    #[error("structs nested deeper than {limit}")]
+    TooDeep { limit: usize },
 }
 
 /// Why a message could not be encoded: a variable array whose length disagrees with
