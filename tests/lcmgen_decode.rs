@@ -305,6 +305,20 @@ fn generated_shapes() {
     assert_eq!(lcmtest::primitives_t::TINY, 1e-300_f64);
     assert_eq!(mbmpc::test_lcmtypes::lcmtest::deep::deep_t::SCALE, 0.5);
     assert_eq!(msg::robot_state_t::STATUS_RUNNING, 0_i8);
+    // Enums: a struct with `value: i32`; values counted on from the largest, from 0.
+    let e = lcmtest::mode_t {
+        value: lcmtest::mode_t::AUTO,
+    };
+    assert_eq!(
+        (
+            lcmtest::mode_t::OFF,
+            lcmtest::mode_t::ON,
+            e.value,
+            lcmtest::mode_t::NEG
+        ),
+        (1, 5, 6, -1)
+    );
+    assert_eq!(e.encode().expect("encode")[8..], 6i32.to_be_bytes());
     assert_eq!(msg::robot_state_t::TYPE_NAME, "mbmpc.robot_state_t");
     assert_eq!(
         <mbmpc::test_lcmtypes::nopkg_t as LcmMessage>::TYPE_NAME,

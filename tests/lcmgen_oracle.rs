@@ -12,8 +12,10 @@ use rand::SeedableRng;
 use serde_json::{json, Value};
 use std::collections::HashMap;
 
-/// Types whose lcm-gen 1.3.1 Python decoder is itself broken: `'>0x4h'` reads 0 bytes.
-const PYTHON_CANNOT_DECODE: &[&str] = &["lcmtest.hexdim_t"];
+/// Types whose lcm-gen 1.3.1 Python decoder is itself broken (their encoder works, so
+/// they are still checked in the other direction): for hexdim_t `'>0x4h'` reads 0
+/// bytes; uses_enum_t's `__init__` calls `mode_t()` without the value it requires.
+const PYTHON_CANNOT_DECODE: &[&str] = &["lcmtest.hexdim_t", "lcmtest.uses_enum_t"];
 
 const CASES_PER_TYPE: u64 = 6;
 
@@ -214,7 +216,11 @@ fn generated_types_match_lcm_gen_python() {
         let file = py_dir.join(s.full_name().replace('.', "/") + ".py");
         let src =
             std::fs::read_to_string(&file).unwrap_or_else(|e| panic!("{}: {e}", file.display()));
-        let want = format!("tmphash = (0x{:x}", lcmgen::base_hash(s));
+        let want = if s.enum_values.is_some() {
+            format!("return 0x{:x}", lcmgen::base_hash(s))
+        } else {
+            format!("tmphash = (0x{:x}", lcmgen::base_hash(s))
+        };
         assert!(
             src.contains(&want),
             "{}: base hash {want} not in lcm-gen's output",

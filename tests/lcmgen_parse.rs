@@ -94,8 +94,16 @@ const SNIPPETS: &[(&str, bool, bool)] = &[
     ("struct a_t { int32_t x; }\njunk", false, false),
     ("struct a_t { struct b_t { int8_t y; } }", false, false),
     ("struct a_t { int32_t x; ", false, false),
+    ("enum e_t { A, B }", true, true),
+    (
+        "package p; enum e_t { A=-3, B; C=0x10 } struct s_t { e_t x; int8_t n; e_t y[n][2]; }",
+        true,
+        true,
+    ),
+    ("enum e_t { A, A }", false, false),
+    ("enum e_t { A=1, B=1 }", false, false),
     // Accepted by lcm-gen, rejected here on purpose (documented in lcmgen/mod.rs).
-    ("enum e_t { A, B }", true, false),
+    ("enum e_t { A=1x }", true, false),           // strtol prefix
     ("struct a_t { foo.bar_t x; }", true, false), // unknown type
     ("struct a_t { a_t x; }", true, false),       // infinite size
     (
@@ -170,7 +178,11 @@ fn accepts_and_rejects_like_lcm_gen() {
                     c_src += &std::fs::read_to_string(e.expect("entry").path()).expect("read c");
                 }
                 for s in lcmgen::parse_str("t.lcm", src).expect("parsed above") {
-                    let want = format!("(uint64_t){:#018x}LL", lcmgen::base_hash(&s));
+                    let want = if s.enum_values.is_some() {
+                        format!("return {:#018x}LL;", lcmgen::base_hash(&s))
+                    } else {
+                        format!("(uint64_t){:#018x}LL", lcmgen::base_hash(&s))
+                    };
                     assert!(
                         c_src.contains(&want),
                         "{} in {src:?}: {want} not in lcm-gen's C",

@@ -216,6 +216,14 @@ fn check(structs: &[Struct], types: &HashMap<String, &Struct>) -> Result<(), Str
                 ));
             }
         }
+        for (vn, _) in s.enum_values.iter().flatten() {
+            if RESERVED_CONSTS.contains(&vn.as_str()) {
+                return Err(format!(
+                    "{}:{}: enum value name '{vn}' is reserved by the Rust generator",
+                    s.file, s.line
+                ));
+            }
+        }
     }
     // A struct may not contain itself through members without a variable dimension
     // (that type would have infinite size, in C as in Rust).
@@ -419,7 +427,12 @@ fn emit_struct(
     let ind2 = format!("{ind}    ");
     let ind3 = format!("{ind}        ");
 
-    let _ = writeln!(out, "{ind}/// LCM type `{full}` ({}:{}).", s.file, s.line);
+    let kind = if s.enum_values.is_some() {
+        "enum"
+    } else {
+        "type"
+    };
+    let _ = writeln!(out, "{ind}/// LCM {kind} `{full}` ({}:{}).", s.file, s.line);
     if !s.doc.is_empty() {
         let _ = writeln!(out, "{ind}///");
         for d in &s.doc {
@@ -468,6 +481,11 @@ fn emit_struct(
     // Consts and hashes.
     let _ = writeln!(out, "{ind}#[allow(non_upper_case_globals)]");
     let _ = writeln!(out, "{ind}impl {name} {{");
+    for (vn, v) in s.enum_values.iter().flatten() {
+        let cn = ident(vn, "enum value name", &format!("{}:{}", s.file, s.line))?;
+        let _ = writeln!(out, "{ind2}/// Enum value `{vn} = {v}`.");
+        let _ = writeln!(out, "{ind2}pub const {cn}: i32 = {v};");
+    }
     for c in &s.consts {
         let cn = ident(&c.name, "const name", &format!("{}:{}", s.file, c.line))?;
         let _ = write!(

@@ -25,6 +25,10 @@ fn hash_string(mut v: i64, s: &str) -> i64 {
 /// the primitive type name (primitives only), the number of dimensions, and per
 /// dimension its mode (0 constant, 1 variable) and its size as written.
 pub fn base_hash(s: &Struct) -> u64 {
+    if s.enum_values.is_some() {
+        // lcm_enum_hash: only the short name, so that values can be added later.
+        return hash_string(0x87654321, &s.name) as u64;
+    }
     let mut v: i64 = 0x12345678;
     for m in &s.members {
         v = hash_string(v, &m.name);
@@ -45,7 +49,8 @@ pub fn base_hash(s: &Struct) -> u64 {
 }
 
 /// The fingerprint of `name`: (base + one term per non-primitive member, each that
-/// type's recursive hash, 0 for a type already on the path) rotated left by one.
+/// type's recursive hash, 0 for a type already on the path) rotated left by one. An
+/// enum's is its base hash as it is.
 pub fn fingerprint(name: &str, types: &HashMap<String, &Struct>, path: &mut Vec<String>) -> u64 {
     if path.iter().any(|p| p == name) {
         return 0;
@@ -53,6 +58,10 @@ pub fn fingerprint(name: &str, types: &HashMap<String, &Struct>, path: &mut Vec<
     let Some(s) = types.get(name) else {
         return 0;
     };
+    if s.enum_values.is_some() {
+        // An enum's recursive hash is its hash, neither rotated nor path-checked.
+        return base_hash(s);
+    }
     path.push(name.to_string());
     let mut h = base_hash(s);
     for m in &s.members {

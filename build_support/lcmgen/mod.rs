@@ -13,12 +13,16 @@
 //!   variable one → `Vec<T>`, outer to inner (`double p[n][3]` → `Vec<[f64; 3]>`).
 //! - consts become associated consts; every struct also gets `BASE_HASH`,
 //!   `FINGERPRINT` and `TYPE_NAME` associated consts, computed here at build time.
+//! - an `enum` (deprecated upstream, still accepted by 1.3.1) becomes a struct with one
+//!   field `pub value: i32` (its wire form) and its values as `i32` associated consts;
+//!   its fingerprint is lcm-gen's enum hash. Any int32 decodes.
 //!
 //! Deliberate differences from lcm-gen: the package is reset at the start of every
 //! file (lcm-gen carries it over between files given on one command line); unknown
-//! nested types, types that contain themselves without a variable array, enums (an
-//! lcm-gen feature, deprecated upstream), int64 consts that overflow, and hex float
-//! consts are errors here.
+//! nested types, types that contain themselves without a variable array, names that
+//! cannot be Rust identifiers (`self`, `super`, ...), int64 consts that overflow, hex
+//! float consts and integer literals with trailing garbage in consts and enum values
+//! are errors here.
 
 #![allow(dead_code, unused_imports)]
 

@@ -166,6 +166,10 @@ pub struct Struct {
     pub line: usize,
     /// Comment lines directly above the struct.
     pub doc: Vec<String>,
+    /// For an LCM `enum`: its values. An enum is represented as a struct with the one
+    /// member `int32_t value` (its wire form, as in lcm-gen's Java and Python), its
+    /// values as consts, and lcm-gen's enum hash as its fingerprint.
+    pub enum_values: Option<Vec<(String, i32)>>,
 }
 
 impl Struct {
@@ -462,12 +466,7 @@ impl<'a> Parser<'a> {
                     self.require(";", "after package name")?;
                 }
                 "struct" => structs.push(self.parse_struct(t.line)?),
-                "enum" => {
-                    return self.err(
-                        t.line,
-                        "LCM enums are not supported by this generator (use int32_t and consts)",
-                    )
-                }
+                "enum" => structs.push(self.parse_enum(t.line)?),
                 _ => {
                     return self.err(
                         t.line,
@@ -493,6 +492,7 @@ impl<'a> Parser<'a> {
             file: self.file.to_string(),
             line,
             doc: self.leading_comments(line),
+            enum_values: None,
         };
         loop {
             if self.try_consume("}") {
@@ -504,6 +504,75 @@ impl<'a> Parser<'a> {
             self.parse_member(&mut s)?;
         }
         Ok(s)
+    }
+
+    /// `enum name { A, B = 5, C; }`: like lcm-gen, a value without `=` is one more
+    /// than the largest so far (which starts at 0), and values and names must be unique.
+    fn parse_enum(&mut self, line: usize) -> Result<Struct, String> {
+        let name = self.next("enum name after 'enum'")?;
+        if !is_ident(&name.text) {
+            return self.err(name.line, format!("invalid enum name '{}'", name.text));
+        }
+        self.require("{", "after enum name")?;
+        let mut values: Vec<(String, i32)> = Vec::new();
+        loop {
+            if self.try_consume("}") {
+                break;
+            }
+            let v = self.next("enum value name or '}'")?;
+            if !is_ident(&v.text) {
+                return self.err(v.line, format!("invalid enum value name '{}'", v.text));
+            }
+            let value = if self.try_consume("=") {
+                let lit = self.next("enum value literal")?;
+                match parse_c_int(&lit.text).and_then(|x| i32::try_from(x).ok()) {
+                    Some(x) => x,
+                    None => {
+                        return self.err(
+                            lit.line,
+                            format!("expected int32 enum value, found '{}'", lit.text),
+                        )
+                    }
+                }
+            } else {
+                let max = values.iter().map(|(_, x)| *x).fold(0, i32::max);
+                match max.checked_add(1) {
+                    Some(x) => x,
+                    None => return self.err(v.line, "enum value overflows int32"),
+                }
+            };
+            if let Some((other, _)) = values.iter().find(|(_, x)| *x == value) {
+                return self.err(
+                    v.line,
+                    format!(
+                        "enum values {other} and {} have the same value {value}",
+                        v.text
+                    ),
+                );
+            }
+            if values.iter().any(|(n, _)| *n == v.text) {
+                return self.err(v.line, format!("enum value {} declared twice", v.text));
+            }
+            values.push((v.text, value));
+            self.try_consume(",");
+            self.try_consume(";");
+        }
+        Ok(Struct {
+            package: self.package.clone(),
+            members: vec![Member {
+                name: "value".to_string(),
+                ty: Type::Prim(Prim::I32),
+                dims: Vec::new(),
+                line: name.line,
+                doc: Some("the enum's value, one of the associated consts".to_string()),
+            }],
+            name: name.text,
+            consts: Vec::new(),
+            file: self.file.to_string(),
+            line,
+            doc: self.leading_comments(line),
+            enum_values: Some(values),
+        })
     }
 
     fn check_new_name(&self, s: &Struct, tok: &Token) -> Result<(), String> {

@@ -83,6 +83,8 @@ pub fn registry() -> Vec<Entry> {
         entry::<t::lcmtest::tree_t>(),
         entry::<t::lcmtest::ping_t>(),
         entry::<t::lcmtest::pong_t>(),
+        entry::<t::lcmtest::mode_t>(),
+        entry::<t::lcmtest::uses_enum_t>(),
         entry::<t::lcmtest::deep::deep_t>(),
         entry::<t::lcmother::tag_t>(),
         entry::<t::nopkg_t>(),

@@ -21,7 +21,10 @@ def lcm_class(name):
 
 def from_json(v):
     if isinstance(v, dict) and "__struct" in v:
-        obj = lcm_class(v["__struct"])()
+        cls = lcm_class(v["__struct"])
+        # Not cls(): 1.3.1's enum classes need a value, and its structs with enum
+        # members fail in __init__. Every slot is set below.
+        obj = cls.__new__(cls)
         for k, x in v["fields"].items():
             setattr(obj, k, from_json(x))
         return obj
