@@ -67,6 +67,17 @@ const SNIPPETS: &[(&str, bool, bool)] = &[
         true,
         true,
     ),
+    ("struct a_t { int16_t n, a[n][n]; }", true, true), // count declared in the same line
+    (
+        "struct a_t { int32_t struct; int32_t type, fn; }",
+        true,
+        true,
+    ), // raw identifiers
+    (
+        "package p; struct a_t { int8_t x; } package q; struct a_t { p.a_t y; }",
+        true,
+        true,
+    ),
     // Rejected by both.
     ("struct a_t{ int32_t x; }", false, false), // lcm-gen's tokenizer: "a_t{" is one token
     ("struct a_t { int32_t x; };", false, false),
@@ -94,6 +105,17 @@ const SNIPPETS: &[(&str, bool, bool)] = &[
     ("struct a_t { int32_t x; }\njunk", false, false),
     ("struct a_t { struct b_t { int8_t y; } }", false, false),
     ("struct a_t { int32_t x; ", false, false),
+    (
+        "struct a_t { const int32_t N=3; int8_t a[N]; }",
+        false,
+        false,
+    ), // consts are no sizes
+    ("struct a_t { const int8_t A=+1; }", false, false), // "=+" is one operator token
+    (
+        "struct a_t { int32_t x; } struct a_t { int8_t y; }",
+        false,
+        false,
+    ), // duplicate type
     ("enum e_t { A, B }", true, true),
     (
         "package p; enum e_t { A=-3, B; C=0x10 } struct s_t { e_t x; int8_t n; e_t y[n][2]; }",

@@ -87,6 +87,7 @@ pub fn registry() -> Vec<Entry> {
         entry::<t::lcmtest::uses_enum_t>(),
         entry::<t::lcmtest::deep::deep_t>(),
         entry::<t::lcmother::tag_t>(),
+        entry::<t::lcmother::point_t>(),
         entry::<t::nopkg_t>(),
     ]
 }
