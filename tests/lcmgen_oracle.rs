@@ -235,3 +235,36 @@ fn project_fingerprints_for_the_report() {
         println!("{:<26} {:#018x}", e.name, e.fingerprint);
     }
 }
+
+/// lcm-spy is Java: lcm-gen's Java output for the project types has the same base hash.
+#[test]
+fn java_base_hashes_match_for_lcm_spy() {
+    let work = tempfile::tempdir().expect("tempdir");
+    let mut checked = 0;
+    for s in lcmgen::parse_dir(&root().join("lcmtypes")).expect("parse") {
+        // `s.file` is relative to the crate root (or absolute): root().join handles both.
+        let file = root().join(&s.file);
+        run(
+            std::process::Command::new("lcm-gen")
+                .arg("--java")
+                .arg("--jpath")
+                .arg(work.path())
+                .arg(&file),
+            std::time::Duration::from_secs(30),
+        );
+        let java = work
+            .path()
+            .join(s.package.replace('.', "/"))
+            .join(format!("{}.java", s.name));
+        let src =
+            std::fs::read_to_string(&java).unwrap_or_else(|e| panic!("{}: {e}", java.display()));
+        let want = format!("LCM_FINGERPRINT_BASE = {:#018x}L;", lcmgen::base_hash(&s));
+        assert!(
+            src.contains(&want),
+            "{}: {want} not in lcm-gen's Java",
+            s.name
+        );
+        checked += 1;
+    }
+    assert_eq!(checked, 5);
+}
