@@ -11,35 +11,13 @@ use mbmpc::msg;
 use rand::SeedableRng;
 use serde_json::{json, Value};
 use std::collections::HashMap;
-use std::path::Path;
-use std::process::Command;
-use std::time::Duration;
 
-/// Types whose lcm-gen 1.3.1 Python decoder is itself broken: `'>0x4h'` reads 0 bytes.
-const PYTHON_CANNOT_DECODE: &[&str] = &["lcmtest.hexdim_t"];
+/// Types whose lcm-gen 1.3.1 Python decoder is itself broken (their encoder works, so
+/// they are still checked in the other direction): for hexdim_t `'>0x4h'` reads 0
+/// bytes; uses_enum_t's `__init__` calls `mode_t()` without the value it requires.
+const PYTHON_CANNOT_DECODE: &[&str] = &["lcmtest.hexdim_t", "lcmtest.uses_enum_t"];
 
 const CASES_PER_TYPE: u64 = 6;
-
-fn oracle(py_dir: &Path, work: &Path, mode: &str, cases: &Value) -> Vec<Value> {
-    let inp = work.join(format!("{mode}_in.json"));
-    let outp = work.join(format!("{mode}_out.json"));
-    std::fs::write(&inp, serde_json::to_vec(cases).expect("json")).expect("write cases");
-    run(
-        Command::new("python3")
-            .arg(root().join("tests/lcmgen_support/oracle.py"))
-            .arg(mode)
-            .arg(&inp)
-            .arg(&outp)
-            .env("PYTHONPATH", py_dir)
-            .env("PYTHONDONTWRITEBYTECODE", "1"),
-        Duration::from_secs(60),
-    );
-    let text = std::fs::read_to_string(&outp).expect("oracle output");
-    match serde_json::from_str(&text).expect("oracle json") {
-        Value::Array(a) => a,
-        v => panic!("oracle output not a list: {v}"),
-    }
-}
 
 /// Hand-built values of the project types, fixed field by field in Rust.
 fn project_values() -> Vec<(&'static str, Vec<u8>, String)> {
@@ -238,7 +216,11 @@ fn generated_types_match_lcm_gen_python() {
         let file = py_dir.join(s.full_name().replace('.', "/") + ".py");
         let src =
             std::fs::read_to_string(&file).unwrap_or_else(|e| panic!("{}: {e}", file.display()));
-        let want = format!("tmphash = (0x{:x}", lcmgen::base_hash(s));
+        let want = if s.enum_values.is_some() {
+            format!("return 0x{:x}", lcmgen::base_hash(s))
+        } else {
+            format!("tmphash = (0x{:x}", lcmgen::base_hash(s))
+        };
         assert!(
             src.contains(&want),
             "{}: base hash {want} not in lcm-gen's output",
@@ -252,4 +234,37 @@ fn project_fingerprints_for_the_report() {
     for e in registry().iter().filter(|e| e.name.starts_with("mbmpc.")) {
         println!("{:<26} {:#018x}", e.name, e.fingerprint);
     }
+}
+
+/// lcm-spy is Java: lcm-gen's Java output for the project types has the same base hash.
+#[test]
+fn java_base_hashes_match_for_lcm_spy() {
+    let work = tempfile::tempdir().expect("tempdir");
+    let mut checked = 0;
+    for s in lcmgen::parse_dir(&root().join("lcmtypes")).expect("parse") {
+        // `s.file` is relative to the crate root (or absolute): root().join handles both.
+        let file = root().join(&s.file);
+        run(
+            std::process::Command::new("lcm-gen")
+                .arg("--java")
+                .arg("--jpath")
+                .arg(work.path())
+                .arg(&file),
+            std::time::Duration::from_secs(30),
+        );
+        let java = work
+            .path()
+            .join(s.package.replace('.', "/"))
+            .join(format!("{}.java", s.name));
+        let src =
+            std::fs::read_to_string(&java).unwrap_or_else(|e| panic!("{}: {e}", java.display()));
+        let want = format!("LCM_FINGERPRINT_BASE = {:#018x}L;", lcmgen::base_hash(&s));
+        assert!(
+            src.contains(&want),
+            "{}: {want} not in lcm-gen's Java",
+            s.name
+        );
+        checked += 1;
+    }
+    assert_eq!(checked, 5);
 }

@@ -41,9 +41,22 @@ fn ident(s: &str, what: &str, where_: &str) -> Result<String, String> {
     }
 }
 
+/// A comment from a .lcm file as Markdown text: `<`, `>`, `[`, `]` escaped so that
+/// rustdoc reads no HTML tags or links into it.
+fn doc_text(text: &str) -> String {
+    let mut s = String::with_capacity(text.len());
+    for c in text.chars() {
+        if matches!(c, '<' | '>' | '[' | ']') {
+            s.push('\\');
+        }
+        s.push(c);
+    }
+    s
+}
+
 fn doc_line(out: &mut String, indent: &str, text: &str) {
     for l in text.lines() {
-        let _ = writeln!(out, "{indent}/// {}", l.trim_end());
+        let _ = writeln!(out, "{indent}/// {}", doc_text(l.trim_end()));
     }
 }
 
@@ -203,12 +216,20 @@ fn check(structs: &[Struct], types: &HashMap<String, &Struct>) -> Result<(), Str
                 ));
             }
         }
+        for (vn, _) in s.enum_values.iter().flatten() {
+            if RESERVED_CONSTS.contains(&vn.as_str()) {
+                return Err(format!(
+                    "{}:{}: enum value name '{vn}' is reserved by the Rust generator",
+                    s.file, s.line
+                ));
+            }
+        }
     }
     // A struct may not contain itself through members without a variable dimension
     // (that type would have infinite size, in C as in Rust).
-    fn visit<'a>(
+    fn visit(
         name: &str,
-        types: &HashMap<String, &'a Struct>,
+        types: &HashMap<String, &Struct>,
         state: &mut HashMap<String, u8>,
         stack: &mut Vec<String>,
     ) -> Result<(), String> {
@@ -406,7 +427,12 @@ fn emit_struct(
     let ind2 = format!("{ind}    ");
     let ind3 = format!("{ind}        ");
 
-    let _ = writeln!(out, "{ind}/// LCM type `{full}` ({}:{}).", s.file, s.line);
+    let kind = if s.enum_values.is_some() {
+        "enum"
+    } else {
+        "type"
+    };
+    let _ = writeln!(out, "{ind}/// LCM {kind} `{full}` ({}:{}).", s.file, s.line);
     if !s.doc.is_empty() {
         let _ = writeln!(out, "{ind}///");
         for d in &s.doc {
@@ -431,7 +457,7 @@ fn emit_struct(
         let _ = write!(out, "{ind2}/// `{}`", member_decl(m));
         match &m.doc {
             Some(d) => {
-                let _ = writeln!(out, ": {}", d.lines().next().unwrap_or(""));
+                let _ = writeln!(out, ": {}", doc_text(d.lines().next().unwrap_or("")));
             }
             None => out.push('\n'),
         }
@@ -455,6 +481,11 @@ fn emit_struct(
     // Consts and hashes.
     let _ = writeln!(out, "{ind}#[allow(non_upper_case_globals)]");
     let _ = writeln!(out, "{ind}impl {name} {{");
+    for (vn, v) in s.enum_values.iter().flatten() {
+        let cn = ident(vn, "enum value name", &format!("{}:{}", s.file, s.line))?;
+        let _ = writeln!(out, "{ind2}/// Enum value `{vn} = {v}`.");
+        let _ = writeln!(out, "{ind2}pub const {cn}: i32 = {v};");
+    }
     for c in &s.consts {
         let cn = ident(&c.name, "const name", &format!("{}:{}", s.file, c.line))?;
         let _ = write!(
@@ -466,7 +497,7 @@ fn emit_struct(
         );
         match &c.doc {
             Some(d) => {
-                let _ = writeln!(out, ": {}", d.lines().next().unwrap_or(""));
+                let _ = writeln!(out, ": {}", doc_text(d.lines().next().unwrap_or("")));
             }
             None => out.push('\n'),
         }
@@ -507,11 +538,13 @@ fn emit_struct(
         out,
         "{ind2}fn decode_field(r: &mut {CODEC}::Reader<'_>, _field: &'static str) -> {RESULT}<Self, crate::lcm::DecodeError> {{"
     );
+    let _ = writeln!(out, "{ind3}r.enter()?;");
     for m in &s.members {
         let base_ty = rust_base_type(&m.ty, &s.package)?;
         let e = decode_expr(m, 0, &base_ty, ctx);
         let _ = writeln!(out, "{ind3}let m_{} = {e}?;", m.name);
     }
+    let _ = writeln!(out, "{ind3}r.leave();");
     let _ = writeln!(out, "{ind3}{OK}(Self {{");
     for (m, f) in s.members.iter().zip(&fields) {
         let _ = writeln!(out, "{ind3}    {f}: m_{},", m.name);

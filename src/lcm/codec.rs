@@ -4,17 +4,24 @@
 
 use super::message::{DecodeError, EncodeError};
 
-/// Zero-wire-size elements (empty arrays, empty structs) a decode may create beyond one
-/// per buffer byte; bounds the memory a hostile count can make us allocate.
+/// Array elements of zero wire size (empty arrays, empty structs) one decode may create,
+/// beyond one per buffer byte: bounds what a hostile count can make us allocate.
+/// Elements that take bytes are bounded by the buffer itself.
 const ZERO_SIZE_BUDGET: usize = 1 << 16;
+
+/// Deepest nesting of structs a decode follows (only recursive types get near it): a
+/// hostile chain of a recursive type must not overflow the stack.
+pub const MAX_DEPTH: usize = 500;
 
 /// A cursor over an encoded buffer. Every read is bounds checked.
 #[derive(Debug)]
 pub struct Reader<'a> {
     buf: &'a [u8],
     pos: usize,
-    /// Array elements still allowed (see [`ZERO_SIZE_BUDGET`]).
+    /// Zero-size array elements still allowed (see [`ZERO_SIZE_BUDGET`]).
     budget: usize,
+    /// Structs being decoded, outermost included.
+    depth: usize,
 }
 
 impl<'a> Reader<'a> {
@@ -23,7 +30,22 @@ impl<'a> Reader<'a> {
             buf,
             pos: 0,
             budget: buf.len().saturating_add(ZERO_SIZE_BUDGET),
+            depth: 0,
         }
+    }
+
+    /// Called by a generated struct decoder before its members (see [`MAX_DEPTH`]).
+    pub fn enter(&mut self) -> Result<(), DecodeError> {
+        if self.depth >= MAX_DEPTH {
+            return Err(DecodeError::TooDeep { limit: MAX_DEPTH });
+        }
+        self.depth += 1;
+        Ok(())
+    }
+
+    /// Called by a generated struct decoder after its members.
+    pub fn leave(&mut self) {
+        self.depth = self.depth.saturating_sub(1);
     }
 
     /// Bytes not yet read.
@@ -64,31 +86,30 @@ impl<'a> Reader<'a> {
         }
     }
 
-    /// Checks that `count` elements of at least `min_size` bytes each can be in the
-    /// rest of the buffer, and charges them to the element budget.
+    /// Checks that `count` elements of at least `min_size` bytes each fit in the rest
+    /// of the buffer. Elements of no wire size (empty arrays or structs) cannot be
+    /// checked that way; they are charged to a budget instead.
     fn reserve(
         &mut self,
         count: usize,
         min_size: usize,
         field: &'static str,
     ) -> Result<(), DecodeError> {
-        if min_size > 0 {
-            let fits = self.remaining() / min_size;
-            if count > fits {
-                return Err(DecodeError::Truncated {
-                    offset: self.pos,
-                    needed: count.saturating_mul(min_size) - self.remaining(),
-                });
-            }
-        }
-        if count > self.budget {
-            return Err(DecodeError::ArrayLength {
+        match self.remaining().checked_div(min_size) {
+            Some(fits) if count > fits => Err(DecodeError::Truncated {
+                offset: self.pos,
+                needed: count.saturating_mul(min_size) - self.remaining(),
+            }),
+            Some(_) => Ok(()),
+            None if count > self.budget => Err(DecodeError::ArrayLength {
                 field,
                 len: i64::try_from(count).unwrap_or(i64::MAX),
-            });
+            }),
+            None => {
+                self.budget -= count;
+                Ok(())
+            }
         }
-        self.budget -= count;
-        Ok(())
     }
 }
 

@@ -3,6 +3,7 @@ encodes values given as JSON, reports fingerprints, and decodes bytes back to JS
 
 usage: oracle.py encode IN.json OUT.json   # [{type, value}] -> [{type, fingerprint, bytes}]
        oracle.py decode IN.json OUT.json   # [{type, bytes}] -> [{type, value, reencoded}|{type, error}]
+       oracle.py fingerprint IN.json OUT.json   # [{type}] -> [{type, fingerprint}]
 
 Floats travel as {"f": hex of the IEEE-754 double bits}, structs as
 {"__struct": "pkg.name", "fields": {...}}.
@@ -20,7 +21,10 @@ def lcm_class(name):
 
 def from_json(v):
     if isinstance(v, dict) and "__struct" in v:
-        obj = lcm_class(v["__struct"])()
+        cls = lcm_class(v["__struct"])
+        # Not cls(): 1.3.1's enum classes need a value, and its structs with enum
+        # members fail in __init__. Every slot is set below.
+        obj = cls.__new__(cls)
         for k, x in v["fields"].items():
             setattr(obj, k, from_json(x))
         return obj
@@ -56,7 +60,9 @@ def main():
     out = []
     for c in cases:
         cls = lcm_class(c["type"])
-        if mode == "encode":
+        if mode == "fingerprint":
+            out.append({"type": c["type"], "fingerprint": "%016x" % cls._get_hash_recursive([])})
+        elif mode == "encode":
             obj = from_json(c["value"])
             out.append({
                 "type": c["type"],
