@@ -40,6 +40,7 @@ struct Samples {
     control: msg::episode_control_t,
     report: msg::episode_report_t,
     model: msg::model_update_t,
+    process: msg::process_status_t,
 }
 
 fn samples() -> Samples {
@@ -109,6 +110,13 @@ fn samples() -> Samples {
             status: msg::model_update_t::STATUS_REJECTED,
             message: String::new(),
         },
+        process: msg::process_status_t {
+            utime: -1,
+            process: "control".to_string(),
+            pid: i32::MAX,
+            state: msg::process_status_t::STATE_ERROR,
+            message: "model file «m.json» rejected: 3 non-finite weights".to_string(),
+        },
     }
 }
 
@@ -119,6 +127,7 @@ fn spec(s: &Samples) -> Value {
     let e = &s.control;
     let r = &s.report;
     let m = &s.model;
+    let p = &s.process;
     json!([
         {"channel": "INTEROP_STATE", "type": "robot_state_t", "fields": {
             "utime": st.utime, "seq": st.seq, "iteration": st.iteration,
@@ -147,6 +156,9 @@ fn spec(s: &Samples) -> Value {
             "content_hash": m.content_hash, "samples": m.samples,
             "train_loss": m.train_loss, "val_loss": m.val_loss, "status": m.status,
             "message": m.message}},
+        {"channel": "INTEROP_PROCESS_STATUS", "type": "process_status_t", "fields": {
+            "utime": p.utime, "process": p.process, "pid": p.pid, "state": p.state,
+            "message": p.message}},
     ])
 }
 
@@ -160,6 +172,8 @@ fn publish_all(lcm: &Lcm, s: &Samples, prefix: &str) {
     lcm.publish(&ch("EPISODE_REPORT"), &s.report)
         .unwrap_or_else(fail);
     lcm.publish(&ch("MODEL"), &s.model).unwrap_or_else(fail);
+    lcm.publish(&ch("PROCESS_STATUS"), &s.process)
+        .unwrap_or_else(fail);
 }
 
 /// A temp dir with the peer's inputs: lcm-gen's Python types and the spec.
@@ -214,7 +228,7 @@ fn prepare_peer(s: &Samples) -> PeerFiles {
         .filter(|p| p.extension().is_some_and(|x| x == "lcm"))
         .collect();
     lcm_files.sort();
-    assert_eq!(lcm_files.len(), 5, "the five mbmpc types: {lcm_files:?}");
+    assert_eq!(lcm_files.len(), 6, "the six mbmpc types: {lcm_files:?}");
     gen.args(&lcm_files);
     run_helper("lcm-gen", gen);
 
@@ -277,6 +291,7 @@ fn rust_publishes_python_decodes_every_type() {
         "episode_control_t",
         "episode_report_t",
         "model_update_t",
+        "process_status_t",
     ] {
         assert!(
             log.lines().any(|l| l.starts_with(&format!("OK {ty} "))),
@@ -334,6 +349,9 @@ fn python_publishes_rust_decodes_every_type() {
     let model = lcm
         .subscribe::<msg::model_update_t>("INTEROP_MODEL")
         .expect("subscribe");
+    let process = lcm
+        .subscribe::<msg::process_status_t>("INTEROP_PROCESS_STATUS")
+        .expect("subscribe");
     let raw: Inbox<RawMessage> = lcm
         .subscribe_raw_pattern("INTEROP_.*", 0)
         .expect("subscribe raw");
@@ -344,6 +362,7 @@ fn python_publishes_rust_decodes_every_type() {
     let got_control = expect_one(&mut lcm, &control, &mut peer);
     let got_report = expect_one(&mut lcm, &report, &mut peer);
     let got_model = expect_one(&mut lcm, &model, &mut peer);
+    let got_process = expect_one(&mut lcm, &process, &mut peer);
     peer.kill();
     let report_peer = peer.log_report();
     assert_eq!(got_state, s.state, "robot_state_t\n{report_peer}");
@@ -351,12 +370,14 @@ fn python_publishes_rust_decodes_every_type() {
     assert_eq!(got_control, s.control, "episode_control_t\n{report_peer}");
     assert_eq!(got_report, s.report, "episode_report_t\n{report_peer}");
     assert_eq!(got_model, s.model, "model_update_t\n{report_peer}");
+    assert_eq!(got_process, s.process, "process_status_t\n{report_peer}");
     for (name, dropped) in [
         ("robot_state_t", state.dropped()),
         ("robot_command_t", command.dropped()),
         ("episode_control_t", control.dropped()),
         ("episode_report_t", report.dropped()),
         ("model_update_t", model.dropped()),
+        ("process_status_t", process.dropped()),
     ] {
         assert_eq!(dropped, 0, "{name}: undecodable messages\n{report_peer}");
     }
@@ -367,12 +388,16 @@ fn python_publishes_rust_decodes_every_type() {
     while let Some(m) = raw.pop() {
         bytes.entry(m.channel).or_insert(m.data);
     }
-    let ours: [(&str, Vec<u8>); 5] = [
+    let ours: [(&str, Vec<u8>); 6] = [
         ("INTEROP_STATE", s.state.encode().expect("encode")),
         ("INTEROP_COMMAND", s.command.encode().expect("encode")),
         ("INTEROP_EPISODE", s.control.encode().expect("encode")),
         ("INTEROP_EPISODE_REPORT", s.report.encode().expect("encode")),
         ("INTEROP_MODEL", s.model.encode().expect("encode")),
+        (
+            "INTEROP_PROCESS_STATUS",
+            s.process.encode().expect("encode"),
+        ),
     ];
     for (channel, want) in ours {
         assert_eq!(

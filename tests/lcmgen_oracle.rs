@@ -85,7 +85,19 @@ fn project_values() -> Vec<(&'static str, Vec<u8>, String)> {
         status: msg::model_update_t::STATUS_REJECTED,
         message: "shape mismatch: état ✓".into(),
     };
+    let proc_status = msg::process_status_t {
+        utime: 9,
+        process: "sim".into(),
+        pid: 4242,
+        state: msg::process_status_t::STATE_READY,
+        message: String::new(),
+    };
     vec![
+        (
+            msg::process_status_t::TYPE_NAME,
+            proc_status.encode().expect("encode"),
+            format!("{proc_status:?}"),
+        ),
         (
             msg::robot_state_t::TYPE_NAME,
             state.encode().expect("encode"),
@@ -266,5 +278,5 @@ fn java_base_hashes_match_for_lcm_spy() {
         );
         checked += 1;
     }
-    assert_eq!(checked, 5);
+    assert_eq!(checked, 6);
 }

@@ -10,6 +10,7 @@ fn project_fingerprints_match_lcm_gen() {
     assert_eq!(msg::episode_control_t::fingerprint(), 0x2aa70b0a37a7aa8f);
     assert_eq!(msg::episode_report_t::fingerprint(), 0x67f569d82a8a5aae);
     assert_eq!(msg::model_update_t::fingerprint(), 0xa73d970a97c9c325);
+    assert_eq!(msg::process_status_t::fingerprint(), 0x98064f671d969a99);
     assert_eq!(msg::robot_command_t::fingerprint(), 0x62ca51713ed7e4ca);
     assert_eq!(msg::robot_state_t::fingerprint(), 0xfb4b90e0eee51e94);
     for (name, fp) in [

@@ -57,31 +57,52 @@ fn learns(config: &str) {
     run_to_end(
         config,
         &out,
-        &["experiment.iterations=3", "experiment.episodes=3", "initial.episodes=30"],
+        &[
+            "experiment.iterations=3",
+            "experiment.episodes=3",
+            "initial.episodes=30",
+        ],
         Duration::from_secs(240),
     );
     let iters = read_csv(&out.join("iterations.csv"));
     assert_eq!(iters.len(), 3, "three iterations in iterations.csv");
     let last = iters.last().unwrap();
     assert_eq!(last[1], "3", "episodes in the last iteration");
-    assert_eq!(last[2], "3", "every episode of the last iteration balances: {last:?}");
+    assert_eq!(
+        last[2], "3",
+        "every episode of the last iteration balances: {last:?}"
+    );
     let state_cost: f64 = last[3].parse().unwrap();
     assert!(state_cost <= 1e-3, "state cost {state_cost} > 1e-3");
     // Every episode's rows are in the data set, each once.
     let episodes = read_csv(&out.join("episodes.csv"));
     assert_eq!(episodes.len(), 30 + 3 * 3);
-    let rows: usize = episodes.iter().map(|e| e[4].parse::<usize>().unwrap()).sum();
+    let rows: usize = episodes
+        .iter()
+        .map(|e| e[4].parse::<usize>().unwrap())
+        .sum();
     let data = read_csv(&out.join("dataset.csv"));
-    assert_eq!(data.len(), rows, "dataset rows = rows reported by the logger");
+    assert_eq!(
+        data.len(),
+        rows,
+        "dataset rows = rows reported by the logger"
+    );
     for e in &episodes {
-        assert_eq!(&e[12..15], &["0", "0", "0"], "no gaps, duplicates or drops: {e:?}");
+        assert_eq!(
+            &e[12..15],
+            &["0", "0", "0"],
+            "no gaps, duplicates or drops: {e:?}"
+        );
     }
     for it in 1..=3 {
         assert!(out.join(format!("models/model-{it:03}.json")).exists());
     }
     assert!(out.join("config.toml").exists());
     for log in ["sim", "log", "control", "train"] {
-        assert!(out.join(format!("logs/{log}.log")).exists(), "logs/{log}.log");
+        assert!(
+            out.join(format!("logs/{log}.log")).exists(),
+            "logs/{log}.log"
+        );
     }
 }
 
@@ -104,7 +125,11 @@ fn gradient_learns_to_balance() {
 #[test]
 fn same_seed_same_dataset() {
     let dir = tempfile::tempdir().unwrap();
-    let sets = ["experiment.iterations=2", "experiment.episodes=2", "initial.episodes=10"];
+    let sets = [
+        "experiment.iterations=2",
+        "experiment.episodes=2",
+        "initial.episodes=10",
+    ];
     let a = dir.path().join("a");
     let b = dir.path().join("b");
     let c = dir.path().join("c");
@@ -117,7 +142,10 @@ fn same_seed_same_dataset() {
     let db = std::fs::read(b.join("dataset.csv")).unwrap();
     let dc = std::fs::read(c.join("dataset.csv")).unwrap();
     assert!(da.len() > 10_000);
-    assert!(da == db, "two runs with the same seed wrote different data sets");
+    assert!(
+        da == db,
+        "two runs with the same seed wrote different data sets"
+    );
     assert!(da != dc, "another seed wrote the same data set");
     let ma = std::fs::read(a.join("models/model-002.json")).unwrap();
     let mb = std::fs::read(b.join("models/model-002.json")).unwrap();
@@ -154,7 +182,11 @@ fn alive(pid: u32) -> bool {
 
 /// Starts a long run and waits until its three children are up and an episode ran.
 fn long_run(out: &Path) -> (ChildGuard, Vec<u32>) {
-    let mut cmd = run_cmd("cartpole-shooting.toml", out, &["experiment.iterations=1000", "initial.episodes=100000"]);
+    let mut cmd = run_cmd(
+        "cartpole-shooting.toml",
+        out,
+        &["experiment.iterations=1000", "initial.episodes=100000"],
+    );
     cmd.arg("--set").arg("lcm.command_timeout_ms=100000");
     let run = ChildGuard::spawn("run", cmd).expect("spawn mbmpc run");
     let pid = run.id();
@@ -181,7 +213,10 @@ fn no_orphans_after_sigint() {
     signal(run.id(), libc::SIGINT);
     let status = run.wait_timeout(Duration::from_secs(20));
     assert!(status.is_some(), "runner did not exit after SIGINT");
-    assert!(!status.unwrap().success(), "an interrupted run reports failure");
+    assert!(
+        !status.unwrap().success(),
+        "an interrupted run reports failure"
+    );
     assert!(
         wait_until(Duration::from_secs(10), || kids.iter().all(|&k| !alive(k))),
         "children outlived the runner: {kids:?}"
@@ -206,7 +241,8 @@ fn crashed_child_stops_the_run_with_its_name() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("run");
     let (mut run, kids) = long_run(&out);
-    let cmdline = |pid: u32| std::fs::read_to_string(format!("/proc/{pid}/cmdline")).unwrap_or_default();
+    let cmdline =
+        |pid: u32| std::fs::read_to_string(format!("/proc/{pid}/cmdline")).unwrap_or_default();
     let control = kids
         .iter()
         .copied()
@@ -214,10 +250,16 @@ fn crashed_child_stops_the_run_with_its_name() {
         .unwrap_or_else(|| panic!("no control child among {kids:?}"));
     signal(control, libc::SIGKILL);
     let status = run.wait_timeout(Duration::from_secs(30));
-    assert!(status.is_some_and(|s| !s.success()), "the run must stop with an error");
+    assert!(
+        status.is_some_and(|s| !s.success()),
+        "the run must stop with an error"
+    );
     let log = run.log();
     assert!(log.contains("control exited unexpectedly"), "{log}");
-    assert!(log.contains("control.log"), "the message names the child's log: {log}");
+    assert!(
+        log.contains("control.log"),
+        "the message names the child's log: {log}"
+    );
     assert!(
         wait_until(Duration::from_secs(10), || kids.iter().all(|&k| !alive(k))),
         "children outlived the runner: {kids:?}"
@@ -229,7 +271,11 @@ fn config_errors_name_file_and_key() {
     let dir = tempfile::tempdir().unwrap();
     let src = std::fs::read_to_string(repo().join("configs/cartpole-cem.toml")).unwrap();
     let bad = dir.path().join("bad.toml");
-    std::fs::write(&bad, src.replace("[experiment]", "[experiment]\nepisodez = 3")).unwrap();
+    std::fs::write(
+        &bad,
+        src.replace("[experiment]", "[experiment]\nepisodez = 3"),
+    )
+    .unwrap();
     let out = mbmpc()
         .args(["run"])
         .arg(&bad)
@@ -239,7 +285,10 @@ fn config_errors_name_file_and_key() {
         .unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success());
-    assert!(err.contains("bad.toml") && err.contains("episodez"), "{err}");
+    assert!(
+        err.contains("bad.toml") && err.contains("episodez"),
+        "{err}"
+    );
 
     let out = mbmpc()
         .arg("run")
@@ -250,7 +299,10 @@ fn config_errors_name_file_and_key() {
         .unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success());
-    assert!(err.contains("cartpole-cem.toml") && err.contains("sampels"), "{err}");
+    assert!(
+        err.contains("cartpole-cem.toml") && err.contains("sampels"),
+        "{err}"
+    );
 
     let out = mbmpc()
         .arg("run")
@@ -269,6 +321,9 @@ fn config_errors_name_file_and_key() {
         .output()
         .unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success() && err.contains("missing.toml"), "{err}");
+    assert!(
+        !out.status.success() && err.contains("missing.toml"),
+        "{err}"
+    );
     assert!(!dir.path().join("r").exists() || !dir.path().join("r/dataset.csv").exists());
 }

@@ -688,6 +688,10 @@ impl Lcm {
     pub fn handle_timeout(&mut self, timeout: Duration) -> Result<bool, LcmError> {
         // SAFETY: raw is a live lcm_t; our handlers do not re-enter liblcm.
         let rc = unsafe { ffi::lcm_handle_timeout(self.raw.as_ptr(), timeout_ms(timeout)) };
+        if rc < 0 && std::io::Error::last_os_error().raw_os_error() == Some(libc::EINTR) {
+            // A signal interrupted the wait (e.g. SIGINT for a clean stop): nothing handled.
+            return Ok(false);
+        }
         if rc < 0 {
             return Err(LcmError::Handle {
                 url: self.url.clone(),

@@ -70,6 +70,7 @@ pub fn registry() -> Vec<Entry> {
         entry::<msg::episode_control_t>(),
         entry::<msg::episode_report_t>(),
         entry::<msg::model_update_t>(),
+        entry::<msg::process_status_t>(),
         entry::<t::lcmtest::primitives_t>(),
         entry::<t::lcmtest::keywords_t>(),
         entry::<t::lcmtest::arrays_t>(),
