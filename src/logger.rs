@@ -145,27 +145,39 @@ impl Logger {
             ep.prev_x = None;
         }
         if let Some(prev) = ep.prev_x.take() {
-            match ep.commands.remove(&(st.seq - 1)) {
-                Some(cmd) if cmd.joint_torque.len() == self.config.action_dim() => {
+            // The action of the transition is the command the plant applied over the
+            // step: command seq-1 in lock-step; in real time possibly an older one (the
+            // plant holds the last command) or none (zero torque after a timeout).
+            let m = self.config.action_dim();
+            let u = match st.command_seq {
+                -1 => Some(vec![0.0; m]),
+                k => ep
+                    .commands
+                    .get(&k)
+                    .filter(|c| c.joint_torque.len() == m)
+                    .map(|c| c.joint_torque.clone()),
+            };
+            match u {
+                Some(u) => {
                     let row = Row {
                         iteration: ep.iteration,
                         episode: ep.episode,
                         step: st.seq - 1,
                         x: prev,
-                        u: cmd.joint_torque.clone(),
+                        u,
                         x_next: x.clone(),
                     };
+                    ep.input_cost += row.u.iter().map(|v| v * v).sum::<f64>();
                     self.writer.append(&row)?;
                     ep.rows += 1;
                     ep.state_cost += self.config.task.eval_cost(&x);
-                    ep.input_cost += cmd.joint_torque.iter().map(|v| v * v).sum::<f64>();
                 }
-                _ => ep.gaps += 1,
+                None => ep.gaps += 1,
             }
         }
-        // Commands older than this state can no longer pair with anything.
-        let seq = st.seq;
-        ep.commands.retain(|&s, _| s >= seq);
+        // Commands older than the one this state says was applied can no longer pair.
+        let keep_from = st.command_seq.max(0);
+        ep.commands.retain(|&s, _| s >= keep_from);
         ep.expected = st.seq + 1;
         ep.prev_x = Some(x.clone());
         ep.last_x = Some(x);
@@ -281,6 +293,7 @@ mod tests {
     fn state(seq: i64, status: i8, theta: f64) -> robot_state_t {
         robot_state_t {
             seq,
+            command_seq: seq - 1,
             iteration: 1,
             episode: 0,
             num_joints: 2,

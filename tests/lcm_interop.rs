@@ -60,6 +60,7 @@ fn samples() -> Samples {
             status: msg::robot_state_t::STATUS_FAULT,
             faults: -17,
             deadline_misses: 99,
+            command_seq: i64::MIN + 1,
         },
         command: msg::robot_command_t {
             utime: i64::MAX,
@@ -136,7 +137,8 @@ fn spec(s: &Samples) -> Value {
             "joint_torque_measured": st.joint_torque_measured,
             "num_points": st.num_points, "point_position": st.point_position,
             "point_velocity": st.point_velocity, "status": st.status,
-            "faults": st.faults, "deadline_misses": st.deadline_misses}},
+            "faults": st.faults, "deadline_misses": st.deadline_misses,
+            "command_seq": st.command_seq}},
         {"channel": "INTEROP_COMMAND", "type": "robot_command_t", "fields": {
             "utime": c.utime, "seq": c.seq, "iteration": c.iteration, "episode": c.episode,
             "num_joints": c.num_joints, "joint_torque": c.joint_torque, "policy": c.policy,

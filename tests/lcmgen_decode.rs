@@ -89,9 +89,10 @@ proptest! {
             status,
             faults: 1,
             deadline_misses: 0,
+            command_seq: -1,
         };
         let b = m.encode().map_err(|e| TestCaseError::fail(e.to_string()))?;
-        prop_assert_eq!(b.len(), 8 + 8 + 8 + 4 + 4 + 4 + 24 * n + 4 + 48 * p + 1 + 4 + 4);
+        prop_assert_eq!(b.len(), 8 + 8 + 8 + 4 + 4 + 4 + 24 * n + 4 + 48 * p + 1 + 4 + 4 + 8);
         prop_assert_eq!(msg::robot_state_t::decode(&b), Ok(m));
     }
 }

@@ -36,6 +36,7 @@ fn project_values() -> Vec<(&'static str, Vec<u8>, String)> {
         status: msg::robot_state_t::STATUS_FAULT,
         faults: 2,
         deadline_misses: 1,
+        command_seq: 6,
     };
     let cmd = msg::robot_command_t {
         utime: 99,

@@ -30,6 +30,8 @@ struct Episode {
     first_sent: Instant,
     faults: i32,
     deadline_misses: i32,
+    /// Seq of the command applied over the last step (-1: none, zero torque).
+    applied: i64,
     /// Real time: the latest command for this episode and when it arrived.
     latest: Option<(robot_command_t, Instant)>,
     next_tick: Instant,
@@ -81,6 +83,7 @@ pub fn run(config: &Config) -> Result<()> {
                             first_sent: now,
                             faults: 0,
                             deadline_misses: 0,
+                            applied: -1,
                             latest: None,
                             next_tick: now + period,
                         };
@@ -133,7 +136,7 @@ pub fn run(config: &Config) -> Result<()> {
                         }
                     }
                     if let Some(cmd) = answer {
-                        let u = command_torques(&cmd, m, &mut ep.faults);
+                        let u = command_torques(&cmd, m, &mut ep.faults, &mut ep.applied);
                         let status = advance(&mut plant, ep, &u, config);
                         publish(&lcm, &ch.state, config, &plant, ep, status)?;
                         if status != robot_state_t::STATUS_RUNNING {
@@ -196,10 +199,11 @@ pub fn run(config: &Config) -> Result<()> {
                                     // The controller missed this period: hold its last command.
                                     ep.deadline_misses += 1;
                                 }
-                                command_torques(&c, m, &mut ep.faults)
+                                command_torques(&c, m, &mut ep.faults, &mut ep.applied)
                             }
                             None => {
                                 ep.faults += 1;
+                                ep.applied = -1;
                                 vec![0.0; m]
                             }
                         };
@@ -227,12 +231,20 @@ pub fn run(config: &Config) -> Result<()> {
     proc::report_errors(&lcm, &hb, result)
 }
 
-/// The torques of a command, or zeros (a counted fault) when it is malformed.
-fn command_torques(cmd: &robot_command_t, m: usize, faults: &mut i32) -> Vec<f64> {
+/// The torques of a command, or zeros (a counted fault) when it is malformed; records
+/// which command was applied.
+fn command_torques(
+    cmd: &robot_command_t,
+    m: usize,
+    faults: &mut i32,
+    applied: &mut i64,
+) -> Vec<f64> {
     if cmd.joint_torque.len() != m || cmd.joint_torque.iter().any(|v| !v.is_finite()) {
         *faults += 1;
+        *applied = -1;
         vec![0.0; m]
     } else {
+        *applied = cmd.seq;
         cmd.joint_torque.clone()
     }
 }
@@ -280,6 +292,7 @@ pub fn state_message(
         status: robot_state_t::STATUS_RUNNING,
         faults: 0,
         deadline_misses: 0,
+        command_seq: -1,
     }
 }
 
@@ -295,6 +308,7 @@ fn publish(
     msg.status = status;
     msg.faults = ep.faults;
     msg.deadline_misses = ep.deadline_misses;
+    msg.command_seq = if ep.seq == 0 { -1 } else { ep.applied };
     let _ = ep.started;
     lcm.publish(channel, &msg)
         .with_context(|| format!("publishing state on {channel}"))?;
