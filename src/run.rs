@@ -496,9 +496,14 @@ fn run_loop(s: &mut Session, opts: &RunOptions) -> Result<(usize, Vec<IterationS
     let started = Instant::now();
     let mut initial_successes = 0;
     for e in 0..cfg.initial.episodes {
+        progress(
+            opts,
+            &format!("initial data: episode {}/{}", e + 1, cfg.initial.episodes),
+        );
         let r = s.episode(0, e as i32, cfg.initial.policy, cfg.initial.steps)?;
         initial_successes += usize::from(r.success);
     }
+    progress(opts, "");
     if !opts.quiet {
         println!(
             "initial data: {} {:?} episodes of {} steps, {} successes ({:.1} s)",
@@ -535,6 +540,17 @@ fn run_loop(s: &mut Session, opts: &RunOptions) -> Result<(usize, Vec<IterationS
             ..Default::default()
         };
         for e in 0..cfg.experiment.episodes {
+            progress(
+                opts,
+                &format!(
+                    "iteration {it}/{}: episode {}/{} ({} successes so far, {:.0} s)",
+                    cfg.experiment.iterations,
+                    e + 1,
+                    cfg.experiment.episodes,
+                    sum.successes,
+                    started.elapsed().as_secs_f64()
+                ),
+            );
             let r = s.episode(it, e as i32, PolicyKind::Mpc, cfg.task.steps)?;
             sum.episodes += 1;
             sum.successes += usize::from(r.success);
@@ -542,6 +558,7 @@ fn run_loop(s: &mut Session, opts: &RunOptions) -> Result<(usize, Vec<IterationS
             sum.input_cost += r.input_cost;
             sum.compute_ms_max = sum.compute_ms_max.max(r.compute_ms_max);
         }
+        progress(opts, "");
         // Collect the commands of the last episode's final step too.
         s.pump(Duration::from_millis(5))?;
         let k = sum.episodes.max(1) as f64;
@@ -611,6 +628,18 @@ pub fn utc_stamp() -> String {
         rem % 3600 / 60,
         rem % 60
     )
+}
+
+/// A transient status line on a terminal (stderr), overwritten by the next; nothing
+/// when stderr is not a terminal or the run is quiet. An empty text clears it.
+fn progress(opts: &RunOptions, text: &str) {
+    use std::io::IsTerminal;
+    if opts.quiet || !std::io::stderr().is_terminal() {
+        return;
+    }
+    let mut err = std::io::stderr();
+    let _ = write!(err, "\r\x1b[2K{text}");
+    let _ = err.flush();
 }
 
 fn mean_std(v: &[i64]) -> (f64, f64) {

@@ -327,3 +327,14 @@ fn config_errors_name_file_and_key() {
     );
     assert!(!dir.path().join("r").exists() || !dir.path().join("r/dataset.csv").exists());
 }
+
+/// The CI smoke config runs as it is and balances in its last iteration.
+#[test]
+fn smoke_config_runs() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("run");
+    run_to_end("cartpole-smoke.toml", &out, &[], Duration::from_secs(120));
+    let iters = read_csv(&out.join("iterations.csv"));
+    assert_eq!(iters.len(), 3);
+    assert_eq!(iters[2][2], "3", "{:?}", iters[2]);
+}
