@@ -97,6 +97,12 @@ pub fn spawn_role(name: &str, args: &[String], log: &Path, lcm_url: &str) -> Res
         .with_context(|| format!("opening {}", log.display()))?;
     let err = out.try_clone()?;
     let mut cmd = Command::new(exe);
+    // Children run in the log's folder, so that files MuJoCo writes on its own
+    // (MUJOCO_LOG.TXT with its warnings) land beside the logs; every path passed is
+    // absolute.
+    if let Some(dir) = log.parent() {
+        cmd.current_dir(dir);
+    }
     cmd.args(args)
         .env("LCM_DEFAULT_URL", lcm_url)
         .stdin(Stdio::null())
