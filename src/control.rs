@@ -65,14 +65,7 @@ pub fn run(config: &Config) -> Result<()> {
     let mut rejected_states: u64 = 0;
 
     let result = (|| -> Result<()> {
-        loop {
-            if proc::stopping() {
-                return Ok(());
-            }
-            lcm.handle_timeout(Duration::from_millis(20))?;
-            lcm.drain()?;
-            hb.tick(&lcm);
-
+        while proc::turn(&mut lcm, &mut hb, Duration::from_millis(20))? {
             while let Some(ctl) = episodes.pop() {
                 match ctl.action {
                     episode_control_t::ACTION_RESET => {
@@ -171,6 +164,7 @@ pub fn run(config: &Config) -> Result<()> {
             }
             held = keep;
         }
+        Ok(())
     })();
     if rejected_states > 0 {
         eprintln!("control: {rejected_states} stale or malformed states");

@@ -241,13 +241,7 @@ pub fn run(config: &Config, out_dir: &Path) -> Result<()> {
     let inbox = lcm.subscribe_raw_pattern(&pattern, 10_000)?;
     let mut hb = Heartbeat::start(&lcm, &ch, "log");
     let result = (|| -> Result<()> {
-        loop {
-            if proc::stopping() {
-                return Ok(());
-            }
-            lcm.handle_timeout(Duration::from_millis(20))?;
-            lcm.drain()?;
-            hb.tick(&lcm);
+        while proc::turn(&mut lcm, &mut hb, Duration::from_millis(20))? {
             let mut shutdown = false;
             while let Some(raw) = inbox.pop() {
                 let data = &raw.data;
@@ -282,6 +276,7 @@ pub fn run(config: &Config, out_dir: &Path) -> Result<()> {
                 return Ok(());
             }
         }
+        Ok(())
     })();
     proc::report_errors(&lcm, &hb, result)
 }

@@ -96,6 +96,18 @@ impl Heartbeat {
     }
 }
 
+/// One turn of a process loop: handles traffic for up to `wait` (everything already
+/// queued too) and sends a heartbeat when due. Returns false once a stop was signalled.
+pub fn turn(lcm: &mut Lcm, hb: &mut Heartbeat, wait: Duration) -> Result<bool> {
+    if stopping() {
+        return Ok(false);
+    }
+    lcm.handle_timeout(wait)?;
+    lcm.drain()?;
+    hb.tick(lcm);
+    Ok(true)
+}
+
 /// Runs a process body and reports a failure on the process channel before returning it.
 pub fn report_errors(lcm: &Lcm, hb: &Heartbeat, result: Result<()>) -> Result<()> {
     match &result {

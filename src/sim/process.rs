@@ -55,18 +55,15 @@ pub fn run(config: &Config) -> Result<()> {
 
     let result = (|| -> Result<()> {
         loop {
-            if proc::stopping() {
-                return Ok(());
-            }
             let wait = match (&current, config.lcm.mode) {
                 (Some(ep), StepMode::Realtime) => {
                     ep.next_tick.saturating_duration_since(Instant::now())
                 }
                 _ => Duration::from_millis(20),
             };
-            lcm.handle_timeout(wait.min(Duration::from_millis(20)))?;
-            lcm.drain()?;
-            hb.tick(&lcm);
+            if !proc::turn(&mut lcm, &mut hb, wait.min(Duration::from_millis(20)))? {
+                return Ok(());
+            }
 
             while let Some(ctl) = episodes.pop() {
                 match ctl.action {
