@@ -1,0 +1,102 @@
+//! CI-sized insertion experiment: `mbmpc run configs/insertion-cem.toml` shrunk with
+//! `--set` (5 PD episodes, 3 iterations of 2 episodes, K = 50, 30 epochs) as child
+//! processes on an LCM port of its own. Asserts that the thesis 4.4.1 PD initial policy
+//! does not solve the task, that every episode runs its 100 steps with finite costs, and
+//! that learning happens: the model of the last iteration predicts the last iteration's
+//! fresh (on-policy, not yet trained on) transitions much better than the first model,
+//! trained on the PD data alone, predicts them.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::Duration;
+
+use common::{unique_lcm_url, ChildGuard};
+use mbmpc::dataset::read_rows;
+use mbmpc::evaluate::prediction_errors;
+
+const ITERATIONS: i32 = 3;
+
+/// Rows of a CSV file with a header, as string fields.
+fn csv_rows(path: &Path) -> Vec<Vec<String>> {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    text.lines()
+        .skip(1)
+        .map(|l| l.split(',').map(str::to_string).collect())
+        .collect()
+}
+
+#[test]
+fn insertion_cem_learns_in_a_ci_sized_run() {
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    let out = tempfile::Builder::new()
+        .prefix("mbmpc-insertion-")
+        .tempdir()
+        .expect("tempdir");
+    let dir = out.path().join("run");
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_mbmpc"));
+    cmd.arg("run")
+        .arg(root.join("configs/insertion-cem.toml"))
+        .arg("--out")
+        .arg(&dir)
+        .arg("--quiet");
+    for set in [
+        format!("lcm.url={}", unique_lcm_url()),
+        "initial.episodes=5".into(),
+        format!("experiment.iterations={ITERATIONS}"),
+        "experiment.episodes=2".into(),
+        "planner.samples=50".into(),
+        "planner.elites=5".into(),
+        "model.epochs=30".into(),
+    ] {
+        cmd.arg("--set").arg(set);
+    }
+    let mut run = ChildGuard::spawn("mbmpc-run", cmd).expect("spawn mbmpc run");
+    if let Err(e) = run.expect_success(Duration::from_secs(100)) {
+        panic!("{e}");
+    }
+
+    // The PD initial policy (thesis 4.4.1) jams the peg against the block's wall.
+    let episodes = csv_rows(&dir.join("episodes.csv"));
+    let pd: Vec<&Vec<String>> = episodes.iter().filter(|r| r[0] == "0").collect();
+    assert_eq!(pd.len(), 5, "initial episodes");
+    assert!(
+        pd.iter().all(|r| r[7] == "0"),
+        "the PD policy inserted the peg: {pd:?}"
+    );
+    // Every episode ran its 100 steps with finite evaluation costs.
+    assert_eq!(episodes.len(), 5 + 2 * ITERATIONS as usize);
+    for r in &episodes {
+        assert_eq!(r[3], "100", "episode {r:?} was cut short");
+        let (sc, ic): (f64, f64) = (
+            r[5].parse().expect("state cost"),
+            r[6].parse().expect("input cost"),
+        );
+        assert!(
+            sc.is_finite() && ic.is_finite() && sc > 0.0,
+            "costs of {r:?}"
+        );
+    }
+    let iterations = csv_rows(&dir.join("iterations.csv"));
+    assert_eq!(iterations.len(), ITERATIONS as usize);
+    for r in &iterations {
+        let ms: f64 = r[7].parse().expect("compute_ms_max");
+        assert!(ms > 0.0 && ms < 1000.0, "compute ms {ms}");
+    }
+
+    // Learning: on the last iteration's transitions, which neither model was trained on,
+    // the last model is far more accurate than the first (PD data only).
+    let rows = read_rows(&dir.join("dataset.csv"), 32, 7).expect("dataset");
+    let model = |it: i32| {
+        mbmpc::model::load(&dir.join("models").join(format!("model-{it:03}.json"))).expect("model")
+    };
+    let (first, _) = prediction_errors(&model(1), &rows, ITERATIONS, 10);
+    let (last, _) = prediction_errors(&model(ITERATIONS), &rows, ITERATIONS, 10);
+    eprintln!("one-step prediction error on iteration {ITERATIONS}'s data: model 1 {first:.3e}, model {ITERATIONS} {last:.3e}");
+    assert!(first.is_finite() && last.is_finite());
+    assert!(
+        last < 0.5 * first,
+        "no learning: model 1 {first:.3e}, model {ITERATIONS} {last:.3e}"
+    );
+}
