@@ -58,15 +58,64 @@ pub enum Cmd {
     },
     /// Runs a whole experiment (thesis Algorithm 1) as child processes.
     Run {
-        config: PathBuf,
+        /// The experiment config (not with --resume: the run's own config.toml is used).
+        #[arg(required_unless_present = "resume")]
+        config: Option<PathBuf>,
         /// Run directory. Default runs/<task>-<planner>-seed<seed>-<UTC time>.
-        #[arg(long)]
+        #[arg(long, conflicts_with = "resume")]
         out: Option<PathBuf>,
         #[arg(long = "set", value_name = "KEY=VALUE")]
         sets: Vec<String>,
-        /// No per-iteration lines.
-        #[arg(long)]
+        /// No progress bar and no per-iteration lines (errors only).
+        #[arg(long, short)]
         quiet: bool,
+        /// Also a line per episode.
+        #[arg(long, short, conflicts_with = "quiet")]
+        verbose: bool,
+        /// Continue the run in DIR after its last fully completed iteration.
+        #[arg(long, value_name = "DIR")]
+        resume: Option<PathBuf>,
+        /// Also write all LCM traffic of the run to DIR/traffic.lcmlog (LCM event log).
+        #[arg(long)]
+        record: bool,
+        /// Do not write DIR/report/ at the end.
+        #[arg(long)]
+        no_report: bool,
+    },
+    /// Figures and comparison tables from run directories (DIR/report/ for one run).
+    Report {
+        #[arg(required = true)]
+        dirs: Vec<PathBuf>,
+        /// Where the figures and summary.md go. Default DIR/report for one run, else
+        /// report/ in the runs' common parent folder.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// Runs every config × seed as independent runs, J at a time, then a summary.
+    Sweep {
+        #[arg(required = true)]
+        configs: Vec<PathBuf>,
+        /// Seeds 1..=N (experiment.seed).
+        #[arg(long, default_value_t = 3)]
+        seeds: u64,
+        /// Runs at the same time.
+        #[arg(long, short, default_value_t = 1)]
+        jobs: usize,
+        /// Sweep directory: runs/<config>-seed<k>/, report/. Default sweeps/<UTC time>.
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// First UDP port; run k (0-based) uses port_base + k. Default 17400.
+        #[arg(long, default_value_t = 17400)]
+        port_base: u16,
+        /// Overrides applied to every run.
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        sets: Vec<String>,
+        /// Record each run's LCM traffic (see `run --record`).
+        #[arg(long)]
+        record: bool,
+        /// Only write OUT/commands.txt (one `mbmpc run` line per run) and print it.
+        #[arg(long)]
+        dry_run: bool,
     },
     /// Measures the target joint positions and tracked points of a keyframe.
     Targets {
@@ -114,9 +163,63 @@ pub fn main_result(cli: Cli) -> Result<()> {
             out,
             sets,
             quiet,
+            verbose,
+            resume,
+            record,
+            no_report,
         } => {
-            let opts = crate::run::RunOptions { out, sets, quiet };
-            crate::run::run(&c, &opts).map(|_| ())
+            let opts = crate::run::RunOptions {
+                out,
+                sets,
+                quiet,
+                verbose,
+                record,
+                report: !no_report,
+            };
+            match resume {
+                Some(dir) => crate::run::resume(&dir, &opts).map(|_| ()),
+                None => {
+                    let c = c.ok_or_else(|| anyhow::anyhow!("a config is needed"))?;
+                    crate::run::run(&c, &opts).map(|_| ())
+                }
+            }
+        }
+        Cmd::Report { dirs, out } => {
+            let r = crate::report::report(&dirs, out.as_deref())?;
+            println!("{}", r.summary);
+            println!("report written to {}", r.dir.display());
+            Ok(())
+        }
+        Cmd::Sweep {
+            configs,
+            seeds,
+            jobs,
+            out,
+            port_base,
+            sets,
+            record,
+            dry_run,
+        } => {
+            let opts = crate::sweep::SweepOptions {
+                configs,
+                seeds,
+                jobs,
+                out,
+                port_base,
+                sets,
+                record,
+                dry_run,
+            };
+            let s = crate::sweep::sweep(&opts)?;
+            if s.failed > 0 {
+                anyhow::bail!(
+                    "{} of {} runs failed (see {})",
+                    s.failed,
+                    s.total,
+                    s.dir.display()
+                );
+            }
+            Ok(())
         }
         Cmd::Targets {
             config: c,

@@ -16,9 +16,12 @@ pub mod model;
 pub mod msg;
 pub mod planner;
 pub mod proc;
+pub mod record;
+pub mod report;
 pub mod run;
 pub mod seeds;
 pub mod sim;
+pub mod sweep;
 pub mod task;
 pub mod train_cmd;
 

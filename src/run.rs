@@ -6,6 +6,13 @@
 //! Children are killed when the runner exits for any reason (drop guards, SIGINT/SIGTERM
 //! handling, and PR_SET_PDEATHSIG for a runner that is SIGKILLed). A child that dies or
 //! falls silent stops the run with its name and log.
+//!
+//! `--resume DIR` continues a killed run after its last fully completed iteration: the
+//! rows of the unfinished iteration are cut from dataset.csv and episodes.csv, its model
+//! file removed, and the loop goes on from there; since every random stream derives
+//! from (seed, iteration, episode), a resumed lock-step run writes the same data as an
+//! uninterrupted one. `--record` writes all traffic under the run's prefix to
+//! DIR/traffic.lcmlog. At the end the runner writes DIR/report/ (`mbmpc report`).
 
 use std::collections::HashMap;
 use std::fs::{File, OpenOptions};
@@ -19,11 +26,12 @@ use anyhow::{anyhow, bail, Context, Result};
 
 use crate::config::{self, Config, PolicyKind};
 use crate::dataset;
-use crate::lcm::transport::{Inbox, Lcm};
+use crate::lcm::transport::{escape_channel, Inbox, Lcm, RawMessage};
 use crate::msg::{
     episode_control_t, episode_report_t, model_update_t, process_status_t, robot_command_t,
 };
 use crate::proc;
+use crate::record::EventLogWriter;
 use crate::seeds::episode_seed;
 
 /// Options of `mbmpc run`.
@@ -33,8 +41,14 @@ pub struct RunOptions {
     pub out: Option<PathBuf>,
     /// `key=value` overrides.
     pub sets: Vec<String>,
-    /// No per-iteration lines.
+    /// No progress bar, no per-iteration lines.
     pub quiet: bool,
+    /// Also a line per episode.
+    pub verbose: bool,
+    /// Record all LCM traffic of the run's prefix to DIR/traffic.lcmlog.
+    pub record: bool,
+    /// Write DIR/report/ at the end.
+    pub report: bool,
 }
 
 /// A child process that is killed and reaped when dropped.
@@ -201,6 +215,31 @@ struct Session {
     commands: Inbox<robot_command_t>,
     last_seen: HashMap<String, Instant>,
     compute_us: Vec<i64>,
+    progress: Progress,
+    /// Commands seen in the current episode (live progress).
+    episode_commands: usize,
+    recorder: Option<Recorder>,
+}
+
+/// `--record`: every message under the run's prefix, written as an LCM event log.
+struct Recorder {
+    inbox: Inbox<RawMessage>,
+    writer: EventLogWriter,
+}
+
+impl Recorder {
+    fn save(&mut self) -> Result<()> {
+        while let Some(m) = self.inbox.pop() {
+            self.writer.write(m.recv_utime, &m.channel, &m.data)?;
+        }
+        if self.inbox.overflowed() > 0 {
+            bail!(
+                "recording: {} messages lost to a full queue",
+                self.inbox.overflowed()
+            );
+        }
+        Ok(())
+    }
 }
 
 impl Session {
@@ -227,6 +266,11 @@ impl Session {
             if c.policy == PolicyKind::Mpc.code() {
                 self.compute_us.push(c.compute_us);
             }
+            self.episode_commands += 1;
+        }
+        self.progress.live(self.episode_commands);
+        if let Some(r) = self.recorder.as_mut() {
+            r.save()?;
         }
         for child in &mut self.children {
             if let Some(status) = child.exited() {
@@ -294,6 +338,7 @@ impl Session {
             steps: steps as i32,
         };
         self.lcm.publish(&ch.episode, &msg)?;
+        self.episode_commands = 0;
         let timeout = Duration::from_secs_f64(self.config.lcm.episode_timeout_s);
         let deadline = Instant::now() + timeout;
         loop {
@@ -399,6 +444,26 @@ impl Session {
     }
 }
 
+/// Where a run starts: from scratch, or after its last completed iteration.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ResumePoint {
+    /// The initial data set is complete (all initial episodes in episodes.csv).
+    pub initial_done: bool,
+    /// Successes among the initial episodes already run.
+    pub initial_successes: usize,
+    /// The last iteration whose row is in iterations.csv (0: none).
+    pub last_iteration: i32,
+}
+
+impl ResumePoint {
+    /// A new run.
+    pub const FRESH: ResumePoint = ResumePoint {
+        initial_done: false,
+        initial_successes: 0,
+        last_iteration: 0,
+    };
+}
+
 /// Resolves the config, prepares the run directory and runs Algorithm 1.
 pub fn run(config_path: &Path, opts: &RunOptions) -> Result<RunSummary> {
     let loaded = config::load(config_path, &opts.sets)?;
@@ -409,7 +474,7 @@ pub fn run(config_path: &Path, opts: &RunOptions) -> Result<RunSummary> {
         .clone()
         .or_else(|| std::env::var("LCM_DEFAULT_URL").ok())
         .unwrap_or_else(|| crate::lcm::transport::DEFAULT_URL.to_string());
-    cfg.lcm.url = Some(url.clone());
+    cfg.lcm.url = Some(url);
     cfg.validate()
         .map_err(|(k, w)| anyhow!("config {}: key `{k}`: {w}", config_path.display()))?;
     let dir = opts.out.clone().unwrap_or_else(|| {
@@ -424,19 +489,210 @@ pub fn run(config_path: &Path, opts: &RunOptions) -> Result<RunSummary> {
     });
     if dir.join("iterations.csv").exists() || dir.join("dataset.csv").exists() {
         bail!(
-            "{} already holds a run: choose another --out or remove it",
+            "{} already holds a run: choose another --out, remove it, or continue it with --resume",
             dir.display()
         );
     }
     std::fs::create_dir_all(dir.join("models"))?;
     std::fs::create_dir_all(dir.join("logs"))?;
     let dir = std::fs::canonicalize(&dir)?;
+    config::write_resolved(&cfg, &dir.join("config.toml"))?;
+    execute(cfg, dir, ResumePoint::FRESH, opts)
+}
+
+/// Continues the run in `dir` after its last fully completed iteration (see
+/// [`prepare_resume`]). `opts.sets` are applied to the run's config.toml (meant for
+/// `lcm.*`: other changes make the run a different experiment).
+pub fn resume(dir: &Path, opts: &RunOptions) -> Result<RunSummary> {
+    let dir = std::fs::canonicalize(dir)
+        .with_context(|| format!("resuming {}: no such run directory", dir.display()))?;
     let cfg_path = dir.join("config.toml");
-    config::write_resolved(&cfg, &cfg_path)?;
+    if !cfg_path.exists() {
+        bail!(
+            "resuming {}: no config.toml: not a run directory",
+            dir.display()
+        );
+    }
+    let mut cfg = config::load(&cfg_path, &opts.sets)?.config;
+    if cfg.lcm.url.is_none() {
+        cfg.lcm.url = Some(
+            std::env::var("LCM_DEFAULT_URL")
+                .unwrap_or_else(|_| crate::lcm::transport::DEFAULT_URL.to_string()),
+        );
+    }
+    if !opts.sets.is_empty() {
+        config::write_resolved(&cfg, &cfg_path)?;
+    }
+    std::fs::create_dir_all(dir.join("models"))?;
+    std::fs::create_dir_all(dir.join("logs"))?;
+    let point = prepare_resume(&dir, &cfg)?;
+    if !opts.quiet {
+        println!(
+            "resuming {}: {}",
+            dir.display(),
+            if point.last_iteration > 0 {
+                format!("after iteration {}", point.last_iteration)
+            } else if point.initial_done {
+                "after the initial data".to_string()
+            } else {
+                "from the start (the initial data was incomplete)".to_string()
+            }
+        );
+    }
+    execute(cfg, dir, point, opts)
+}
+
+/// Cuts a run directory back to its last fully completed iteration: iterations.csv to
+/// its consecutive complete rows 1..=k, dataset.csv and episodes.csv to the rows of
+/// iterations <= k (iteration 0, the initial data, only when all its episodes are
+/// there), models/ to model-001..k, and removes half-written files. Returns where the
+/// loop continues.
+pub fn prepare_resume(dir: &Path, cfg: &Config) -> Result<ResumePoint> {
+    let iterations = dir.join("iterations.csv");
+    let mut last = 0;
+    if iterations.exists() {
+        let text = std::fs::read(&iterations)?;
+        let mut keep = 0usize;
+        let mut pos = 0usize;
+        for (k, line) in text.split_inclusive(|&b| b == b'\n').enumerate() {
+            let complete = line.ends_with(b"\n");
+            if k == 0 {
+                if !complete {
+                    break;
+                }
+                pos += line.len();
+                keep = pos;
+                continue;
+            }
+            let it = first_field(line);
+            if !complete || it != Some(last + 1) || last >= cfg.experiment.iterations as i32 {
+                break;
+            }
+            last += 1;
+            pos += line.len();
+            keep = pos;
+        }
+        truncate_file(&iterations, keep as u64)?;
+    }
+    let episodes = dir.join("episodes.csv");
+    let dataset = dir.join("dataset.csv");
+    // Initial data: complete only if every initial episode was reported.
+    cut_after_iteration(&episodes, last)?;
+    let mut initial_done = last > 0;
+    let mut initial_successes = 0;
+    if episodes.exists() {
+        let text = std::fs::read_to_string(&episodes)?;
+        let initial: Vec<&str> = text
+            .lines()
+            .skip(1)
+            .filter(|l| first_field(l.as_bytes()) == Some(0))
+            .collect();
+        initial_done |= initial.len() >= cfg.initial.episodes;
+        initial_successes = initial
+            .iter()
+            .filter(|l| l.split(',').nth(7) == Some("1"))
+            .count();
+    }
+    let keep_through = if initial_done { last } else { -1 };
+    cut_after_iteration(&episodes, keep_through)?;
+    cut_after_iteration(&dataset, keep_through)?;
+    if !initial_done {
+        initial_successes = 0;
+    }
+    let models = dir.join("models");
+    if models.exists() {
+        for entry in std::fs::read_dir(&models)? {
+            let entry = entry?;
+            let name = entry.file_name().to_string_lossy().into_owned();
+            let stale = name.starts_with('.')
+                || name
+                    .strip_prefix("model-")
+                    .and_then(|n| n.strip_suffix(".json"))
+                    .and_then(|n| n.parse::<i32>().ok())
+                    .is_some_and(|k| k > last);
+            if stale {
+                std::fs::remove_file(entry.path())?;
+            }
+        }
+    }
+    let _ = std::fs::remove_dir_all(dir.join("report"));
+    Ok(ResumePoint {
+        initial_done,
+        initial_successes,
+        last_iteration: last,
+    })
+}
+
+/// The first comma-separated field of a CSV line as an integer.
+fn first_field(line: &[u8]) -> Option<i32> {
+    let end = line.iter().position(|&b| b == b',').unwrap_or(line.len());
+    std::str::from_utf8(&line[..end]).ok()?.trim().parse().ok()
+}
+
+/// Keeps the header and the rows up to the first one that is incomplete or belongs to
+/// an iteration after `last` (-1: keep only the header).
+fn cut_after_iteration(path: &Path, last: i32) -> Result<()> {
+    if !path.exists() {
+        return Ok(());
+    }
+    let text = std::fs::read(path)?;
+    let mut keep = 0usize;
+    for (k, line) in text.split_inclusive(|&b| b == b'\n').enumerate() {
+        if !line.ends_with(b"\n") {
+            break;
+        }
+        if k > 0 && first_field(line).is_none_or(|it| it > last) {
+            break;
+        }
+        keep += line.len();
+    }
+    truncate_file(path, keep as u64)
+}
+
+fn truncate_file(path: &Path, len: u64) -> Result<()> {
+    let f = OpenOptions::new()
+        .write(true)
+        .open(path)
+        .with_context(|| format!("opening {}", path.display()))?;
+    if f.metadata()?.len() != len {
+        f.set_len(len)
+            .with_context(|| format!("truncating {}", path.display()))?;
+        f.sync_all()?;
+    }
+    Ok(())
+}
+
+/// A file name in `dir` not taken yet: `stem.ext`, else `stem.1.ext`, `stem.2.ext`, ...
+fn free_name(dir: &Path, stem: &str, ext: &str) -> PathBuf {
+    let first = dir.join(format!("{stem}.{ext}"));
+    if !first.exists() {
+        return first;
+    }
+    (1..)
+        .map(|k| dir.join(format!("{stem}.{k}.{ext}")))
+        .find(|p| !p.exists())
+        .unwrap_or(first)
+}
+
+/// Starts the children and runs the loop from `point`; writes the report at the end.
+fn execute(cfg: Config, dir: PathBuf, point: ResumePoint, opts: &RunOptions) -> Result<RunSummary> {
+    let url = cfg.lcm.url.clone().unwrap_or_default();
+    let cfg_path = dir.join("config.toml");
     proc::install_signal_handlers();
 
     let mut lcm = Lcm::new(Some(&url))?;
     let ch = cfg.lcm.channels();
+    let recorder = if opts.record {
+        let path = free_name(&dir, "traffic", "lcmlog");
+        let inbox =
+            lcm.subscribe_raw_pattern(&format!("{}.*", escape_channel(&cfg.lcm.prefix)), 200_000)?;
+        Some(Recorder {
+            inbox,
+            writer: EventLogWriter::create(&path)?,
+        })
+    } else {
+        None
+    };
     let reports = lcm.subscribe::<episode_report_t>(&ch.report)?;
     let statuses = lcm.subscribe_with_capacity::<process_status_t>(&ch.process, 200)?;
     let model_statuses = lcm.subscribe::<model_update_t>(&ch.model_status)?;
@@ -467,8 +723,12 @@ pub fn run(config_path: &Path, opts: &RunOptions) -> Result<RunSummary> {
         commands,
         last_seen: HashMap::new(),
         compute_us: Vec::new(),
+        progress: Progress::new(&cfg, opts, point),
+        episode_commands: 0,
+        recorder,
     };
-    let result = run_loop(&mut s, opts);
+    let result = run_loop(&mut s, opts, point);
+    s.progress.finish();
     // Ask the children to exit, then make sure they did.
     let bye = episode_control_t {
         utime: proc::now_us(),
@@ -481,7 +741,25 @@ pub fn run(config_path: &Path, opts: &RunOptions) -> Result<RunSummary> {
             c.kill();
         }
     }
+    if let Some(r) = s.recorder.as_mut() {
+        let _ = s.lcm.drain();
+        let saved = r.save().and_then(|()| Ok(r.writer.flush()?));
+        if result.is_ok() {
+            saved?;
+        }
+        if !opts.quiet {
+            println!("recorded {} LCM events", r.writer.events());
+        }
+    }
     let (initial_successes, iterations) = result?;
+    if opts.report {
+        match crate::report::report(std::slice::from_ref(&dir), None) {
+            Ok(r) if !opts.quiet => println!("report: {}", r.dir.display()),
+            Ok(_) => {}
+            // The run's data is complete; a report can be made again with `mbmpc report`.
+            Err(e) => eprintln!("mbmpc run: warning: no report: {e}"),
+        }
+    }
     Ok(RunSummary {
         dir,
         initial_successes,
@@ -490,30 +768,36 @@ pub fn run(config_path: &Path, opts: &RunOptions) -> Result<RunSummary> {
     })
 }
 
-fn run_loop(s: &mut Session, opts: &RunOptions) -> Result<(usize, Vec<IterationSummary>)> {
+fn run_loop(
+    s: &mut Session,
+    opts: &RunOptions,
+    point: ResumePoint,
+) -> Result<(usize, Vec<IterationSummary>)> {
     s.wait_ready(Duration::from_secs(30))?;
     let cfg = s.config.clone();
     let started = Instant::now();
-    let mut initial_successes = 0;
-    for e in 0..cfg.initial.episodes {
-        progress(
-            opts,
-            &format!("initial data: episode {}/{}", e + 1, cfg.initial.episodes),
-        );
-        let r = s.episode(0, e as i32, cfg.initial.policy, cfg.initial.steps)?;
-        initial_successes += usize::from(r.success);
+    let mut initial_successes = point.initial_successes;
+    if !point.initial_done {
+        for e in 0..cfg.initial.episodes {
+            s.progress.episode_start(0, e, cfg.initial.steps);
+            let r = s.episode(0, e as i32, cfg.initial.policy, cfg.initial.steps)?;
+            initial_successes += usize::from(r.success);
+            s.progress.episode_end(&r, cfg.initial.steps);
+        }
+        s.progress.lines_update("initial data done");
+        if !opts.quiet {
+            s.progress.println(&format!(
+                "initial data: {} {:?} episodes of {} steps, {} successes ({:.1} s)",
+                cfg.initial.episodes,
+                cfg.initial.policy,
+                cfg.initial.steps,
+                initial_successes,
+                started.elapsed().as_secs_f64()
+            ));
+        }
     }
-    progress(opts, "");
     if !opts.quiet {
-        println!(
-            "initial data: {} {:?} episodes of {} steps, {} successes ({:.1} s)",
-            cfg.initial.episodes,
-            cfg.initial.policy,
-            cfg.initial.steps,
-            initial_successes,
-            started.elapsed().as_secs_f64()
-        );
-        println!(
+        s.progress.println(&format!(
             "{:>4} {:>9} {:>11} {:>11} {:>17} {:>11} {:>11} {:>8}",
             "iter",
             "successes",
@@ -523,12 +807,13 @@ fn run_loop(s: &mut Session, opts: &RunOptions) -> Result<(usize, Vec<IterationS
             "pred_err",
             "val_loss",
             "rows"
-        );
+        ));
     }
     let mut out = Vec::new();
     let n = cfg.state_dim();
     let m = cfg.action_dim();
-    for it in 1..=cfg.experiment.iterations as i32 {
+    for it in point.last_iteration + 1..=cfg.experiment.iterations as i32 {
+        s.progress.training(it);
         let (train_loss, val_loss, train_samples, train_seconds) = s.train(it)?;
         s.compute_us.clear();
         let mut sum = IterationSummary {
@@ -540,25 +825,15 @@ fn run_loop(s: &mut Session, opts: &RunOptions) -> Result<(usize, Vec<IterationS
             ..Default::default()
         };
         for e in 0..cfg.experiment.episodes {
-            progress(
-                opts,
-                &format!(
-                    "iteration {it}/{}: episode {}/{} ({} successes so far, {:.0} s)",
-                    cfg.experiment.iterations,
-                    e + 1,
-                    cfg.experiment.episodes,
-                    sum.successes,
-                    started.elapsed().as_secs_f64()
-                ),
-            );
+            s.progress.episode_start(it, e, cfg.task.steps);
             let r = s.episode(it, e as i32, PolicyKind::Mpc, cfg.task.steps)?;
             sum.episodes += 1;
             sum.successes += usize::from(r.success);
             sum.state_cost += r.state_cost;
             sum.input_cost += r.input_cost;
             sum.compute_ms_max = sum.compute_ms_max.max(r.compute_ms_max);
+            s.progress.episode_end(&r, cfg.task.steps);
         }
-        progress(opts, "");
         // Collect the commands of the last episode's final step too.
         s.pump(Duration::from_millis(5))?;
         let k = sum.episodes.max(1) as f64;
@@ -579,8 +854,12 @@ fn run_loop(s: &mut Session, opts: &RunOptions) -> Result<(usize, Vec<IterationS
             ITERATIONS_HEADER,
             &sum.csv_line(),
         )?;
+        s.progress.lines_update(&format!(
+            "iteration {it} done: {}/{} successes",
+            sum.successes, sum.episodes
+        ));
         if !opts.quiet {
-            println!(
+            s.progress.println(&format!(
                 "{:>4} {:>6}/{:<2} {:>11.3e} {:>11.3e} {:>9.3}±{:<7.3} {:>11.3e} {:>11.3e} {:>8}",
                 it,
                 sum.successes,
@@ -592,16 +871,16 @@ fn run_loop(s: &mut Session, opts: &RunOptions) -> Result<(usize, Vec<IterationS
                 sum.prediction_error,
                 sum.val_loss,
                 sum.dataset_rows
-            );
+            ));
         }
         out.push(sum);
     }
     if !opts.quiet {
-        println!(
+        s.progress.println(&format!(
             "run finished in {:.1} s: {}",
             started.elapsed().as_secs_f64(),
             s.dir.display()
-        );
+        ));
     }
     Ok((initial_successes, out))
 }
@@ -630,16 +909,163 @@ pub fn utc_stamp() -> String {
     )
 }
 
-/// A transient status line on a terminal (stderr), overwritten by the next; nothing
-/// when stderr is not a terminal or the run is quiet. An empty text clears it.
-fn progress(opts: &RunOptions, text: &str) {
-    use std::io::IsTerminal;
-    if opts.quiet || !std::io::stderr().is_terminal() {
-        return;
+/// How `mbmpc run` shows progress: an indicatif bar on a terminal (stderr), plain
+/// `progress:` lines on stderr otherwise (CI logs), nothing with --quiet. The bar
+/// counts control steps (the planned steps of every episode of the run), so its rate
+/// is steps per second and its ETA covers the episodes still to run (training time
+/// shows up as a lower rate).
+struct Progress {
+    mode: ProgressMode,
+    verbose: bool,
+    iterations: usize,
+    episodes: usize,
+    initial_episodes: usize,
+    total: u64,
+    done: u64,
+    /// Steps done when this process started (a resumed run).
+    done_at_start: u64,
+    started: Instant,
+    /// The planned steps of the current episode.
+    current_steps: u64,
+    stage: String,
+}
+
+enum ProgressMode {
+    Off,
+    Lines,
+    Bar(indicatif::ProgressBar),
+}
+
+impl Progress {
+    fn new(cfg: &Config, opts: &RunOptions, point: ResumePoint) -> Progress {
+        use std::io::IsTerminal;
+        let init = (cfg.initial.episodes * cfg.initial.steps) as u64;
+        let per_it = (cfg.experiment.episodes * cfg.task.steps) as u64;
+        let total = init + per_it * cfg.experiment.iterations as u64;
+        let done =
+            if point.initial_done { init } else { 0 } + per_it * point.last_iteration.max(0) as u64;
+        let mode = if opts.quiet {
+            ProgressMode::Off
+        } else if std::io::stderr().is_terminal() {
+            let bar = indicatif::ProgressBar::with_draw_target(
+                Some(total),
+                indicatif::ProgressDrawTarget::stderr_with_hz(5),
+            )
+            .with_position(done);
+            let style = indicatif::ProgressStyle::with_template(
+                "{spinner} [{elapsed_precise}] {bar:30.cyan/blue} {pos}/{len} steps, {per_sec}, ETA {eta} · {msg}",
+            )
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar());
+            bar.set_style(style);
+            bar.reset_eta();
+            ProgressMode::Bar(bar)
+        } else {
+            ProgressMode::Lines
+        };
+        Progress {
+            mode,
+            verbose: opts.verbose,
+            iterations: cfg.experiment.iterations,
+            episodes: cfg.experiment.episodes,
+            initial_episodes: cfg.initial.episodes,
+            total,
+            done,
+            done_at_start: done,
+            started: Instant::now(),
+            current_steps: 0,
+            stage: String::new(),
+        }
     }
-    let mut err = std::io::stderr();
-    let _ = write!(err, "\r\x1b[2K{text}");
-    let _ = err.flush();
+
+    fn set_message(&mut self, msg: String) {
+        if let ProgressMode::Bar(b) = &self.mode {
+            b.set_message(msg.clone());
+        }
+        self.stage = msg;
+    }
+
+    fn training(&mut self, it: i32) {
+        self.set_message(format!("iteration {it}/{}: training", self.iterations));
+    }
+
+    fn episode_start(&mut self, it: i32, e: usize, steps: usize) {
+        self.current_steps = steps as u64;
+        let msg = if it == 0 {
+            format!("initial data: episode {}/{}", e + 1, self.initial_episodes)
+        } else {
+            format!(
+                "iteration {it}/{}: episode {}/{}",
+                self.iterations,
+                e + 1,
+                self.episodes
+            )
+        };
+        self.set_message(msg);
+    }
+
+    /// Steps seen so far in the current episode.
+    fn live(&self, commands: usize) {
+        if let ProgressMode::Bar(b) = &self.mode {
+            b.set_position(self.done + (commands as u64).min(self.current_steps));
+        }
+    }
+
+    fn episode_end(&mut self, r: &episode_report_t, planned: usize) {
+        self.done += planned as u64;
+        if let ProgressMode::Bar(b) = &self.mode {
+            b.set_position(self.done);
+        }
+        if self.verbose {
+            self.println(&format!(
+                "  iteration {} episode {}: {} steps, {}, state cost {:.3e}, input cost {:.3e}, compute {:.2} ms",
+                r.iteration,
+                r.episode,
+                r.steps,
+                if r.success { "success" } else { "failure" },
+                r.state_cost,
+                r.input_cost,
+                r.compute_ms_mean
+            ));
+            let stage = self.stage.clone();
+            self.lines_update(&stage);
+        }
+    }
+
+    /// A plain progress line (only when not on a terminal).
+    fn lines_update(&self, what: &str) {
+        if let ProgressMode::Lines = self.mode {
+            let secs = self.started.elapsed().as_secs_f64();
+            let rate = (self.done - self.done_at_start) as f64 / secs.max(1e-9);
+            let left = self.total.saturating_sub(self.done) as f64;
+            let eta = if rate > 0.0 {
+                format!("{:.0} s", left / rate)
+            } else {
+                "?".into()
+            };
+            eprintln!(
+                "progress: {what}: {}/{} steps ({:.0} %), {:.0} steps/s, elapsed {:.0} s, ETA {eta}",
+                self.done,
+                self.total,
+                100.0 * self.done as f64 / self.total.max(1) as f64,
+                rate,
+                secs
+            );
+        }
+    }
+
+    /// A line on stdout that does not garble the bar.
+    fn println(&self, line: &str) {
+        match &self.mode {
+            ProgressMode::Bar(b) => b.suspend(|| println!("{line}")),
+            _ => println!("{line}"),
+        }
+    }
+
+    fn finish(&self) {
+        if let ProgressMode::Bar(b) = &self.mode {
+            b.finish_and_clear();
+        }
+    }
 }
 
 fn mean_std(v: &[i64]) -> (f64, f64) {
