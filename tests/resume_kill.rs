@@ -1,0 +1,185 @@
+//! `mbmpc run --resume`: a run SIGKILLed in the middle of an iteration, then resumed,
+//! ends with the same files as an uninterrupted run of the same config and seed
+//! (lock-step): dataset.csv byte for byte; iterations.csv and episodes.csv in every
+//! column but the measured times (compute_ms_*, train_seconds); models/ equal but for
+//! the creation time stamp and the training seconds.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::Duration;
+
+use common::{unique_lcm_url, wait_until, ChildGuard};
+
+fn repo() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+const SETS: [&str; 4] = [
+    "experiment.iterations=3",
+    "experiment.episodes=4",
+    "initial.episodes=15",
+    "model.epochs=60",
+];
+
+fn run_cmd(out: &Path, url: &str) -> Command {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_mbmpc"));
+    cmd.arg("run")
+        .arg(repo().join("configs/cartpole-smoke.toml"))
+        .arg("--out")
+        .arg(out)
+        .arg("--quiet")
+        .arg("--no-report")
+        .arg("--set")
+        .arg(format!("lcm.url=\"{url}\""));
+    for s in SETS {
+        cmd.arg("--set").arg(s);
+    }
+    cmd
+}
+
+fn lines(path: &Path) -> Vec<String> {
+    std::fs::read_to_string(path)
+        .unwrap_or_default()
+        .lines()
+        .map(str::to_string)
+        .collect()
+}
+
+/// The CSV's lines with the given (0-based) columns blanked.
+fn without(path: &Path, cols: &[usize]) -> Vec<String> {
+    lines(path)
+        .iter()
+        .map(|l| {
+            l.split(',')
+                .enumerate()
+                .map(|(i, f)| if cols.contains(&i) { "*" } else { f })
+                .collect::<Vec<_>>()
+                .join(",")
+        })
+        .collect()
+}
+
+fn model_without_times(path: &Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let mut v: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let meta = v
+        .get_mut("meta")
+        .and_then(|m| m.as_object_mut())
+        .expect("model meta");
+    meta.remove("created_utime");
+    meta.remove("seconds");
+    v
+}
+
+#[test]
+fn killed_mid_iteration_then_resumed_equals_uninterrupted() {
+    let dir = tempfile::tempdir().unwrap();
+    let reference = dir.path().join("reference");
+    let resumed = dir.path().join("resumed");
+    let url = unique_lcm_url();
+
+    let mut r = ChildGuard::spawn("reference", run_cmd(&reference, &url)).unwrap();
+    r.expect_success(Duration::from_secs(240))
+        .unwrap_or_else(|e| panic!("{e}"));
+
+    // The same run, SIGKILLed once an episode of iteration 2 has been reported.
+    let mut k = ChildGuard::spawn("killed", run_cmd(&resumed, &url)).unwrap();
+    let episodes = resumed.join("episodes.csv");
+    let mid = wait_until(Duration::from_secs(240), || {
+        lines(&episodes).iter().any(|l| l.starts_with("2,"))
+    });
+    assert!(mid, "iteration 2 never started\n{}", k.log_report());
+    k.kill(); // SIGKILL: no clean-up of any kind in the runner.
+    let done_at_kill = lines(&resumed.join("iterations.csv")).len().saturating_sub(1);
+    assert!(
+        done_at_kill < 3,
+        "the run had finished before it was killed"
+    );
+    // Its children die with it (PR_SET_PDEATHSIG); give the kernel a moment.
+    std::thread::sleep(Duration::from_millis(300));
+    let eps_at_kill = lines(&episodes).len() - 1;
+    assert!(
+        eps_at_kill > 15 + 4,
+        "killed after iteration 1 ({eps_at_kill} episodes)"
+    );
+
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_mbmpc"));
+    cmd.arg("run")
+        .arg("--resume")
+        .arg(&resumed)
+        .arg("--no-report")
+        .arg("--set")
+        .arg(format!("lcm.url=\"{url}\""));
+    let mut res = ChildGuard::spawn("resume", cmd).unwrap();
+    res.expect_success(Duration::from_secs(240))
+        .unwrap_or_else(|e| panic!("{e}"));
+    assert!(
+        res.log().contains("resuming") && res.log().contains("after iteration"),
+        "{}",
+        res.log()
+    );
+
+    let da = std::fs::read(reference.join("dataset.csv")).unwrap();
+    let db = std::fs::read(resumed.join("dataset.csv")).unwrap();
+    assert!(da.len() > 10_000);
+    assert!(da == db, "dataset.csv differs from the uninterrupted run's");
+    // iterations.csv: compute_ms_mean, _std, _max (5, 6, 7) and train_seconds (14) are
+    // measured times.
+    let ia = without(&reference.join("iterations.csv"), &[5, 6, 7, 14]);
+    let ib = without(&resumed.join("iterations.csv"), &[5, 6, 7, 14]);
+    assert_eq!(ia.len(), 4, "header and three iterations");
+    assert_eq!(ia, ib, "iterations.csv");
+    // episodes.csv: compute_ms_mean, _max (8, 9).
+    let ea = without(&reference.join("episodes.csv"), &[8, 9]);
+    let eb = without(&resumed.join("episodes.csv"), &[8, 9]);
+    assert_eq!(ea.len(), 1 + 15 + 3 * 4, "each episode once");
+    assert_eq!(ea, eb, "episodes.csv");
+    let names = |d: &Path| {
+        let mut v: Vec<String> = std::fs::read_dir(d.join("models"))
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        v.sort();
+        v
+    };
+    assert_eq!(names(&reference), names(&resumed));
+    assert_eq!(names(&resumed).len(), 3);
+    for it in 1..=3 {
+        let f = format!("models/model-{it:03}.json");
+        assert_eq!(
+            model_without_times(&reference.join(&f)),
+            model_without_times(&resumed.join(&f)),
+            "{f}"
+        );
+    }
+}
+
+/// A run killed during its initial data starts over: the partial initial episodes are
+/// dropped, and the result is the uninterrupted run's data set.
+#[test]
+fn killed_during_initial_data_starts_over() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("run");
+    let url = unique_lcm_url();
+    let mut k = ChildGuard::spawn("killed", run_cmd(&out, &url)).unwrap();
+    let episodes = out.join("episodes.csv");
+    let started = wait_until(Duration::from_secs(120), || lines(&episodes).len() > 3);
+    assert!(started, "no initial episode\n{}", k.log_report());
+    k.kill();
+    let n = lines(&episodes).len() - 1;
+    std::thread::sleep(Duration::from_millis(300));
+    if n >= 15 {
+        // Too fast to catch in the initial data on this machine: nothing to test.
+        return;
+    }
+    let cfg = mbmpc::config::load(&out.join("config.toml"), &[])
+        .unwrap()
+        .config;
+    let point = mbmpc::run::prepare_resume(&out, &cfg).unwrap();
+    assert!(!point.initial_done);
+    assert_eq!(point.last_iteration, 0);
+    assert_eq!(lines(&episodes).len(), 1, "only the header is left");
+    assert_eq!(lines(&out.join("dataset.csv")).len(), 1);
+}
