@@ -1154,14 +1154,7 @@ pub fn report(dirs: &[PathBuf], out: Option<&Path>) -> Result<ReportOutput, Repo
     let what = if single {
         format!("{task} ({})", runs[0].label)
     } else {
-        format!(
-            "{task}: {}",
-            groups
-                .iter()
-                .map(|g| g.0.as_str())
-                .collect::<Vec<_>>()
-                .join(" vs ")
-        )
+        format!("{task}, {} methods", groups.len())
     };
     let stem = |s: &str| {
         if single {
@@ -1172,7 +1165,7 @@ pub fn report(dirs: &[PathBuf], out: Option<&Path>) -> Result<ReportOutput, Repo
     };
     files.extend(save(
         &Figure {
-            title: format!("{what}: state cost and success rate per iteration"),
+            title: format!("{what}: state cost and success rate"),
             rows: 2,
             cols: 1,
             size: (1100, 900),
@@ -1183,7 +1176,7 @@ pub fn report(dirs: &[PathBuf], out: Option<&Path>) -> Result<ReportOutput, Repo
     )?);
     files.extend(save(
         &Figure {
-            title: format!("{what}: state cost and prediction error per iteration"),
+            title: format!("{what}: state cost and prediction error"),
             rows: 2,
             cols: 1,
             size: (1100, 900),

@@ -953,9 +953,15 @@ impl Progress {
             )
             .with_position(done);
             let style = indicatif::ProgressStyle::with_template(
-                "{spinner} [{elapsed_precise}] {bar:30.cyan/blue} {pos}/{len} steps, {per_sec}, ETA {eta} · {msg}",
+                "{spinner} [{elapsed_precise}] {bar:30.cyan/blue} {pos}/{len} steps, {rate}, ETA {eta} · {msg}",
             )
-            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar());
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
+            .with_key(
+                "rate",
+                |st: &indicatif::ProgressState, w: &mut dyn std::fmt::Write| {
+                    let _ = write!(w, "{:.0} steps/s", st.per_sec());
+                },
+            );
             bar.set_style(style);
             bar.reset_eta();
             ProgressMode::Bar(bar)
@@ -1012,6 +1018,7 @@ impl Progress {
 
     fn episode_end(&mut self, r: &episode_report_t, planned: usize) {
         self.done += planned as u64;
+        self.current_steps = 0;
         if let ProgressMode::Bar(b) = &self.mode {
             b.set_position(self.done);
         }

@@ -92,7 +92,9 @@ fn killed_mid_iteration_then_resumed_equals_uninterrupted() {
     });
     assert!(mid, "iteration 2 never started\n{}", k.log_report());
     k.kill(); // SIGKILL: no clean-up of any kind in the runner.
-    let done_at_kill = lines(&resumed.join("iterations.csv")).len().saturating_sub(1);
+    let done_at_kill = lines(&resumed.join("iterations.csv"))
+        .len()
+        .saturating_sub(1);
     assert!(
         done_at_kill < 3,
         "the run had finished before it was killed"
