@@ -768,7 +768,7 @@ fn main_variables(cfg: &Config, xml: &str) -> Vec<(String, String)> {
                         .and_then(|s| s.strip_suffix("_x"))
                         .unwrap_or(&n)
                         .to_string();
-                    (format!("distance of {site} to its target"), "m".into())
+                    (site, "m".into())
                 })
                 .collect()
         }
@@ -862,7 +862,14 @@ fn episodes_figure(run: &RunData, cfg: &Config) -> Result<Option<Figure>, Report
         .collect();
     // Rows: inputs (one panel), one panel per main variable (one for all when there
     // are more than three), cost.
-    let var_panels = if vars.len() <= 3 { vars.len() } else { 1 };
+    // Point distances share one panel (one line per point), as do more than three
+    // joints; up to three joints get a panel each (units differ: m, rad).
+    let points = matches!(cfg.task.success, Success::PointsNear { .. });
+    let var_panels = if !points && vars.len() <= 3 {
+        vars.len()
+    } else {
+        1
+    };
     let nrows = 2 + var_panels;
     let mut panels = Vec::new();
     let cunit = cost_unit(cfg, &xml);
@@ -945,12 +952,25 @@ fn episodes_figure(run: &RunData, cfg: &Config) -> Result<Option<Figure>, Report
             }
         } else {
             grid[1].push(Panel {
-                title: format!("iteration {it}, episode 0: main state variables"),
+                title: if points {
+                    format!(
+                        "iteration {it}, episode 0: distance of the peg points to their targets"
+                    )
+                } else {
+                    format!("iteration {it}, episode 0: joint positions")
+                },
                 x_desc: "time (s)".into(),
                 x_int: false,
                 x_from_zero: true,
                 legend_low: false,
-                y_desc: with_unit("value", vars.first().map_or("", |v| v.1.as_str())),
+                y_desc: with_unit(
+                    if points {
+                        "distance to target"
+                    } else {
+                        "position"
+                    },
+                    vars.first().map_or("", |v| v.1.as_str()),
+                ),
                 log_y: false,
                 y_range: None,
                 series: vars
