@@ -81,6 +81,9 @@ pub enum Cmd {
         /// Do not write DIR/report/ at the end.
         #[arg(long)]
         no_report: bool,
+        /// The method's name in reports (written to DIR/label). Default: the planner kind.
+        #[arg(long)]
+        label: Option<String>,
     },
     /// Figures and comparison tables from run directories (DIR/report/ for one run).
     Report {
@@ -167,6 +170,7 @@ pub fn main_result(cli: Cli) -> Result<()> {
             resume,
             record,
             no_report,
+            label,
         } => {
             let opts = crate::run::RunOptions {
                 out,
@@ -175,6 +179,7 @@ pub fn main_result(cli: Cli) -> Result<()> {
                 verbose,
                 record,
                 report: !no_report,
+                label,
             };
             match resume {
                 Some(dir) => crate::run::resume(&dir, &opts).map(|_| ()),

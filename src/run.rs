@@ -49,6 +49,8 @@ pub struct RunOptions {
     pub record: bool,
     /// Write DIR/report/ at the end.
     pub report: bool,
+    /// The method's name in reports, written to DIR/label.
+    pub label: Option<String>,
 }
 
 /// A child process that is killed and reaped when dropped.
@@ -497,6 +499,9 @@ pub fn run(config_path: &Path, opts: &RunOptions) -> Result<RunSummary> {
     std::fs::create_dir_all(dir.join("logs"))?;
     let dir = std::fs::canonicalize(&dir)?;
     config::write_resolved(&cfg, &dir.join("config.toml"))?;
+    if let Some(label) = &opts.label {
+        std::fs::write(dir.join("label"), format!("{label}\n"))?;
+    }
     execute(cfg, dir, ResumePoint::FRESH, opts)
 }
 

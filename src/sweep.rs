@@ -99,6 +99,8 @@ pub fn plan(opts: &SweepOptions, out: &Path) -> Result<Vec<SweepRun>> {
                 "--out".into(),
                 dir.display().to_string(),
                 "--no-report".into(),
+                "--label".into(),
+                label.clone(),
             ];
             if opts.record {
                 args.push("--record".into());
@@ -204,8 +206,6 @@ pub fn sweep(opts: &SweepOptions) -> Result<SweepSummary> {
         }
         while active.len() < jobs {
             let Some(r) = pending.pop_front() else { break };
-            std::fs::create_dir_all(&r.dir)?;
-            std::fs::write(r.dir.join("label"), format!("{}\n", r.label))?;
             let name = format!("{}-seed{}", r.label, r.seed);
             match spawn_role(&name, &r.args, &r.log, &r.url) {
                 Ok(child) => active.push((r, child, Instant::now())),
