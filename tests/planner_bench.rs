@@ -61,6 +61,7 @@ fn time_planners_on_insertion_sizes() {
             horizon: 10,
             samples: 2000,
             range: None,
+            threads: 1,
         },
         PlannerConfig::Cem {
             horizon: 10,
@@ -70,11 +71,13 @@ fn time_planners_on_insertion_sizes() {
             init_mean: PerDim::Scalar(0.0),
             init_var: PerDim::Vector(vec![36.0, 36.0, 36.0, 4.0, 1.0, 1.0, 1.0]),
             alpha: 0.0,
+            threads: 1,
         },
         PlannerConfig::Gradient {
             horizon: 10,
             steps: 9,
             learning_rate: 0.5,
+            threads: 1,
         },
     ];
     let x0 = vec![0.1f32; 32];

@@ -128,6 +128,7 @@ fn configs(horizon: usize) -> Vec<PlannerConfig> {
             horizon,
             samples: 2000,
             range: None,
+            threads: 1,
         },
         PlannerConfig::Cem {
             horizon,
@@ -137,11 +138,13 @@ fn configs(horizon: usize) -> Vec<PlannerConfig> {
             init_mean: PerDim::Scalar(0.0),
             init_var: PerDim::Scalar(1.0),
             alpha: 0.0,
+            threads: 1,
         },
         PlannerConfig::Gradient {
             horizon,
             steps: 200,
             learning_rate: 0.2,
+            threads: 1,
         },
     ]
 }
@@ -300,7 +303,7 @@ fn cem_warm_start_shifts_the_mean() {
         init_var: PerDim::Vector(vec![4.0]),
         alpha: 0.0,
     };
-    let mut cem = Cem::new(bounds, params.clone(), 2).expect("cem");
+    let mut cem = Cem::new(bounds, params.clone(), 2, 1).expect("cem");
     assert_eq!(cem.warm_start_mean(), vec![0.25; 5]);
     let plan = cem.plan(&model, &c, &[1.0, 0.0]).expect("plan");
     let mean = cem.mean().to_vec();
@@ -316,6 +319,7 @@ fn cem_warm_start_shifts_the_mean() {
             ..params
         },
         2,
+        1,
     )
     .expect("cem");
     let p1 = frozen.plan(&model, &c, &[1.0, 0.0]).expect("plan");
@@ -475,7 +479,8 @@ fn planner_config_is_a_tagged_enum() {
         PlannerConfig::RandomShooting {
             horizon: 10,
             samples: 2000,
-            range: None
+            range: None,
+            threads: 1
         }
     ));
     // Unknown keys and kinds are parse errors.

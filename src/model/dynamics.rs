@@ -13,8 +13,9 @@ pub const STD_FLOOR: f32 = 1e-6;
 /// A batched, differentiable one-step model `x' = step(x, u)`.
 ///
 /// Rows are row-major: `xs` is n × state_dim, `us` n × action_dim. Callers pass slices of
-/// exactly those lengths (the planners check the dimensions once per plan).
-pub trait Dynamics {
+/// exactly those lengths (the planners check the dimensions once per plan). `Sync` so
+/// that a planner can roll out parts of a population on several threads.
+pub trait Dynamics: Sync {
     /// State dimension s.
     fn state_dim(&self) -> usize;
     /// Action dimension m.
@@ -230,13 +231,21 @@ impl DynamicsModel {
         let (s, m) = (self.state_dim, self.action_dim);
         let input = self.mlp.input_buffer(n, ws);
         let (mean, std) = (&self.input_norm.mean, &self.input_norm.std);
-        for i in 0..n {
-            let row = &mut input[i * (s + m)..(i + 1) * (s + m)];
-            for j in 0..s {
-                row[j] = (xs[i * s + j] - mean[j]) / std[j];
+        let (mean_x, mean_u) = mean.split_at(s);
+        let (std_x, std_u) = std.split_at(s);
+        for (i, (row, x)) in input
+            .chunks_exact_mut(s + m)
+            .zip(xs.chunks_exact(s))
+            .take(n)
+            .enumerate()
+        {
+            let u = &us[i * m..(i + 1) * m];
+            let (row_x, row_u) = row.split_at_mut(s);
+            for (((r, v), mu), sd) in row_x.iter_mut().zip(x).zip(mean_x).zip(std_x) {
+                *r = (v - mu) / sd;
             }
-            for j in 0..m {
-                row[s + j] = (us[i * m + j] - mean[s + j]) / std[s + j];
+            for (((r, v), mu), sd) in row_u.iter_mut().zip(u).zip(mean_u).zip(std_u) {
+                *r = (v - mu) / sd;
             }
         }
     }

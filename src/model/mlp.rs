@@ -73,9 +73,16 @@ impl Workspace {
     }
 }
 
+/// Row counts up to this use [`small`]'s matrix-vector loops instead of `sgemm`, whose
+/// packing of both operands costs more than the product for a handful of rows (the
+/// gradient planner's single sequence, cart-pole's small populations).
+pub const SMALL_ROWS: usize = 4;
+
 /// `c = a · b + beta · c` with explicit strides: m × k times k × n.
 ///
 /// Bounds are checked here (cheaply, once per call) because `sgemm` takes raw pointers.
+/// Which kernel runs depends on `m` and the strides only, so a row's result does not
+/// depend on how many other rows share the call beyond that.
 #[allow(clippy::too_many_arguments)]
 fn gemm(
     m: usize,
@@ -96,6 +103,18 @@ fn gemm(
     // Invariants of this module's callers; a failure is a bug, never data-dependent.
     assert!(k == 0 || (a.len() > last(m, k, rsa, csa) && b.len() > last(k, n, rsb, csb)));
     assert!(c.len() > last(m, n, rsc, 1));
+    if m <= SMALL_ROWS && k > 0 && (csb == 1 || rsb == 1) {
+        for r in 0..m {
+            let c_row = &mut c[r * rsc..r * rsc + n];
+            let a_at = |i: usize| a[r * rsa + i * csa];
+            if csb == 1 {
+                small::row_times_matrix(k, &a_at, b, rsb, beta, c_row);
+            } else {
+                small::row_times_transposed(k, &a_at, b, csb, beta, c_row);
+            }
+        }
+        return;
+    }
     // SAFETY: the asserts above keep every element sgemm touches inside the slices.
     unsafe {
         matrixmultiply::sgemm(
@@ -114,6 +133,155 @@ fn gemm(
             rsc as isize,
             1,
         );
+    }
+}
+
+/// Matrix-vector kernels for one row at a time, written so that the compiler vectorises
+/// them; on x86-64 with AVX2 and FMA (detected at run time, as `matrixmultiply` does) the
+/// same code is compiled a second time for those instructions.
+mod small {
+    /// `c = a · B + beta · c` for one row `a` (k values, read through `a_at`) and B
+    /// row-major with row stride `rsb` (each of the k rows of B contiguous).
+    pub(super) fn row_times_matrix(
+        k: usize,
+        a_at: &dyn Fn(usize) -> f32,
+        b: &[f32],
+        rsb: usize,
+        beta: f32,
+        c: &mut [f32],
+    ) {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            // SAFETY: the CPU has the features the function is compiled for.
+            unsafe { axpy_rows_fma(k, a_at, b, rsb, beta, c) };
+            return;
+        }
+        axpy_rows::<false>(k, a_at, b, rsb, beta, c);
+    }
+
+    /// `c[j] = Σ_i a_i · B[i, j] + beta · c[j]` where column j of B is contiguous at
+    /// `b[j · csb..]` (B is the transpose of a row-major matrix).
+    pub(super) fn row_times_transposed(
+        k: usize,
+        a_at: &dyn Fn(usize) -> f32,
+        b: &[f32],
+        csb: usize,
+        beta: f32,
+        c: &mut [f32],
+    ) {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            // SAFETY: the CPU has the features the function is compiled for.
+            unsafe { dots_fma(k, a_at, b, csb, beta, c) };
+            return;
+        }
+        dots::<false>(k, a_at, b, csb, beta, c);
+    }
+
+    #[inline(always)]
+    fn madd<const FMA: bool>(x: f32, y: f32, acc: f32) -> f32 {
+        if FMA {
+            x.mul_add(y, acc)
+        } else {
+            x * y + acc
+        }
+    }
+
+    #[inline(always)]
+    fn axpy_rows<const FMA: bool>(
+        k: usize,
+        a_at: &dyn Fn(usize) -> f32,
+        b: &[f32],
+        rsb: usize,
+        beta: f32,
+        c: &mut [f32],
+    ) {
+        let n = c.len();
+        if beta == 0.0 {
+            c.fill(0.0);
+        } else if beta != 1.0 {
+            c.iter_mut().for_each(|v| *v *= beta);
+        }
+        for i in 0..k {
+            let av = a_at(i);
+            let row = &b[i * rsb..i * rsb + n];
+            for (cv, bv) in c.iter_mut().zip(row) {
+                *cv = madd::<FMA>(av, *bv, *cv);
+            }
+        }
+    }
+
+    #[inline(always)]
+    fn dots<const FMA: bool>(
+        k: usize,
+        a_at: &dyn Fn(usize) -> f32,
+        b: &[f32],
+        csb: usize,
+        beta: f32,
+        c: &mut [f32],
+    ) {
+        const LANES: usize = 16;
+        let mut a_buf = [0f32; 256];
+        let a_row: &[f32] = if k <= a_buf.len() {
+            for (i, v) in a_buf[..k].iter_mut().enumerate() {
+                *v = a_at(i);
+            }
+            &a_buf[..k]
+        } else {
+            &[]
+        };
+        for (j, cv) in c.iter_mut().enumerate() {
+            let col = &b[j * csb..j * csb + k];
+            let mut acc = [0f32; LANES];
+            let mut sum;
+            if a_row.len() == k {
+                let mut ac = a_row.chunks_exact(LANES);
+                let mut bc = col.chunks_exact(LANES);
+                for (x, y) in (&mut ac).zip(&mut bc) {
+                    for l in 0..LANES {
+                        acc[l] = madd::<FMA>(x[l], y[l], acc[l]);
+                    }
+                }
+                sum = acc.iter().sum::<f32>();
+                for (x, y) in ac.remainder().iter().zip(bc.remainder()) {
+                    sum = madd::<FMA>(*x, *y, sum);
+                }
+            } else {
+                sum = 0.0;
+                for (i, y) in col.iter().enumerate() {
+                    sum = madd::<FMA>(a_at(i), *y, sum);
+                }
+            }
+            *cv = if beta == 0.0 { sum } else { sum + beta * *cv };
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn axpy_rows_fma(
+        k: usize,
+        a_at: &dyn Fn(usize) -> f32,
+        b: &[f32],
+        rsb: usize,
+        beta: f32,
+        c: &mut [f32],
+    ) {
+        axpy_rows::<true>(k, a_at, b, rsb, beta, c);
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn dots_fma(
+        k: usize,
+        a_at: &dyn Fn(usize) -> f32,
+        b: &[f32],
+        csb: usize,
+        beta: f32,
+        c: &mut [f32],
+    ) {
+        dots::<true>(k, a_at, b, csb, beta, c);
     }
 }
 

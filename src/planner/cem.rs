@@ -8,16 +8,37 @@
 //! call's final mean shifted one step earlier, the last step filled with the initial mean;
 //! the variance restarts from the initial variance at every call, so the search width does
 //! not collapse across steps. [`Planner::reset`] restarts the mean from the initial mean.
+//!
+//! The sampling, the batched rollout and the threads are [`Population`]'s; this file is
+//! the algorithm: sample around the mean, score, refit to the elites, repeat.
 
-use rand::SeedableRng;
+use rand::{RngCore, SeedableRng};
 use rand_distr::{Distribution, StandardNormal};
 use rand_pcg::Pcg64Mcg;
 
+use super::population::{Population, Sampler};
 use super::{
     argmin_finite, check_dims, Bounds, Dynamics, Fallback, PerDim, Plan, PlanError, Planner,
     Rollout,
 };
 use crate::cost::Cost;
+
+/// `u = mean + sd · N(0, 1)` per step and dimension (H × m each).
+struct Gaussian<'a> {
+    mean: &'a [f32],
+    sd: &'a [f32],
+}
+
+impl Sampler for Gaussian<'_> {
+    fn sample(&self, rng: &mut Pcg64Mcg, t: usize, row: &mut [f32]) {
+        let m = row.len();
+        let (mean, sd) = (&self.mean[t * m..(t + 1) * m], &self.sd[t * m..(t + 1) * m]);
+        for ((u, mu), sd) in row.iter_mut().zip(mean).zip(sd) {
+            let z: f32 = StandardNormal.sample(rng);
+            *u = mu + sd * z;
+        }
+    }
+}
 
 /// CEM settings (see [`super::PlannerConfig::Cem`] for their meaning and defaults).
 #[derive(Clone, Debug, PartialEq)]
@@ -53,18 +74,20 @@ pub struct Cem {
     /// Current mean, H × m; after a plan, its solution.
     mean: Vec<f32>,
     var: Vec<f32>,
+    /// √var, the sampling width of the current iteration.
+    sd: Vec<f32>,
     /// Whether `mean` holds a previous solution to shift.
     warm: bool,
-    seqs: Vec<f32>,
-    costs: Vec<f32>,
+    population: Population,
     order: Vec<usize>,
     rollout: Rollout,
     one_cost: Vec<f32>,
 }
 
 impl Cem {
-    /// A CEM planner for the bounds.
-    pub fn new(bounds: Bounds, p: CemParams, seed: u64) -> Result<Cem, PlanError> {
+    /// A CEM planner for the bounds; the samples are rolled out on up to `threads`
+    /// threads (the result does not depend on it).
+    pub fn new(bounds: Bounds, p: CemParams, seed: u64, threads: usize) -> Result<Cem, PlanError> {
         let m = bounds.dim();
         if p.horizon == 0 || p.samples == 0 || p.elites == 0 {
             return Err(PlanError::Config(
@@ -99,9 +122,9 @@ impl Cem {
             rng: Pcg64Mcg::seed_from_u64(seed),
             mean: vec![0.0; h * m],
             var: vec![0.0; h * m],
+            sd: vec![0.0; h * m],
             warm: false,
-            seqs: vec![0.0; h * p.samples * m],
-            costs: vec![0.0; p.samples],
+            population: Population::new(p.samples, h, m, threads),
             order: (0..p.samples).collect(),
             rollout: Rollout::default(),
             one_cost: vec![0.0; 1],
@@ -154,26 +177,24 @@ impl Planner for Cem {
         }
         let mut best: Option<(f32, usize)> = None;
         for _ in 0..self.iterations {
-            // Sample: u = mean + sqrt(var) · N(0, 1), clipped to the bounds.
-            for t in 0..h {
-                for j in 0..k {
-                    let row = &mut self.seqs[(t * k + j) * m..(t * k + j + 1) * m];
-                    for (d, u) in row.iter_mut().enumerate() {
-                        let z: f32 = StandardNormal.sample(&mut self.rng);
-                        *u = self.mean[t * m + d] + self.var[t * m + d].sqrt() * z;
-                    }
-                }
+            // Sample: u = mean + sqrt(var) · N(0, 1), clipped to the bounds; roll out.
+            for (sd, var) in self.sd.iter_mut().zip(&self.var) {
+                *sd = var.sqrt();
             }
-            self.bounds.clamp_rows(&mut self.seqs);
-            self.rollout
-                .costs(model, cost, x0, &self.seqs, k, h, m, &mut self.costs);
-            let Some(j) = argmin_finite(&self.costs) else {
+            let seed = self.rng.next_u64();
+            let sampler = Gaussian {
+                mean: &self.mean,
+                sd: &self.sd,
+            };
+            let pop = &mut self.population;
+            pop.sample_and_evaluate(model, cost, x0, &self.bounds, seed, &sampler);
+            let costs = pop.costs();
+            let Some(j) = argmin_finite(costs) else {
                 best = None;
                 break;
             };
-            best = Some((self.costs[j], j));
+            best = Some((costs[j], j));
             // Elites: the e cheapest (infinite costs sort last).
-            let costs = &self.costs;
             self.order.clear();
             self.order.extend(0..k);
             if e < k {
@@ -185,10 +206,11 @@ impl Planner for Cem {
             if n_finite == 0 {
                 break;
             }
+            // Refit: the elites' mean and (population) variance per step and dimension.
             let inv = 1.0 / n_finite as f32;
             for t in 0..h {
                 for d in 0..m {
-                    let at = |i: usize| self.seqs[(t * k + i) * m + d];
+                    let at = |i: usize| pop.action(i, t)[d];
                     let finite = elites.iter().filter(|&&i| costs[i].is_finite());
                     let mu = finite.clone().map(|&i| at(i)).sum::<f32>() * inv;
                     let var = finite
@@ -220,7 +242,7 @@ impl Planner for Cem {
         match best {
             // The mean is not finite but the last iteration's best sample was: use it.
             Some((c, j)) if self.iterations > 0 => Ok(Plan {
-                action: self.seqs[j * m..(j + 1) * m].to_vec(),
+                action: self.population.action(j, 0).to_vec(),
                 predicted_cost: c,
                 fallback: None,
             }),

@@ -32,6 +32,8 @@ pub struct GradientDescent {
     cgx: Vec<f32>,
     cgu: Vec<f32>,
     stage: Vec<f32>,
+    /// The safe action (zero clamped to the bounds), the warm start's new last step.
+    safe: Vec<f32>,
 }
 
 impl GradientDescent {
@@ -68,6 +70,7 @@ impl GradientDescent {
             cgx: Vec::new(),
             cgu: vec![0.0; m],
             stage: vec![0.0; 1],
+            safe: bounds.safe_action(),
             bounds,
         };
         g.reset();
@@ -177,8 +180,7 @@ impl Planner for GradientDescent {
         let (m, h) = (self.bounds.dim(), self.horizon);
         if self.warm {
             self.us.copy_within(m.., 0);
-            let safe = self.bounds.safe_action();
-            self.us[(h - 1) * m..].copy_from_slice(&safe);
+            self.us[(h - 1) * m..].copy_from_slice(&self.safe);
         }
         let mut us = std::mem::take(&mut self.us);
         let mut grad = std::mem::take(&mut self.grad);

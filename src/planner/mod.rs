@@ -15,6 +15,7 @@
 
 pub mod cem;
 pub mod gradient;
+mod population;
 pub mod random_shooting;
 
 use serde::{Deserialize, Serialize};
@@ -131,6 +132,10 @@ pub enum PlannerConfig {
         /// bounds. Default: the bounds themselves.
         #[serde(default)]
         range: Option<PerDim>,
+        /// Threads the K rollouts are split across (1 = the calling thread only). The
+        /// plan does not depend on it. Default 1.
+        #[serde(default = "default_threads")]
+        threads: usize,
     },
     /// Cross-entropy method, Algorithm 4.
     Cem {
@@ -157,6 +162,10 @@ pub enum PlannerConfig {
         /// Default 0 (Algorithm 4; Chua et al. use 0.1).
         #[serde(default)]
         alpha: f32,
+        /// Threads the K rollouts are split across (1 = the calling thread only). The
+        /// plan does not depend on it. Default 1.
+        #[serde(default = "default_threads")]
+        threads: usize,
     },
     /// Gradient descent through the rollout, Algorithm 2.
     Gradient {
@@ -169,9 +178,16 @@ pub enum PlannerConfig {
         /// Learning rate γ (action units per unit of dV/du). Default 0.5.
         #[serde(default = "default_lr")]
         learning_rate: f32,
+        /// Accepted for a uniform config; one sequence is planned on the calling thread.
+        /// Default 1.
+        #[serde(default = "default_threads")]
+        threads: usize,
     },
 }
 
+fn default_threads() -> usize {
+    1
+}
 fn default_horizon() -> usize {
     10
 }
@@ -284,6 +300,22 @@ impl PlannerConfig {
             | PlannerConfig::Gradient { horizon, .. } => *horizon,
         }
     }
+    /// Threads the rollouts are split across.
+    pub fn threads(&self) -> usize {
+        match self {
+            PlannerConfig::RandomShooting { threads, .. }
+            | PlannerConfig::Cem { threads, .. }
+            | PlannerConfig::Gradient { threads, .. } => *threads,
+        }
+    }
+    /// Sets the number of threads the rollouts are split across (at least 1).
+    pub fn set_threads(&mut self, n: usize) {
+        match self {
+            PlannerConfig::RandomShooting { threads, .. }
+            | PlannerConfig::Cem { threads, .. }
+            | PlannerConfig::Gradient { threads, .. } => *threads = n.max(1),
+        }
+    }
     /// The `kind` key of this planner (`random_shooting`, `cem`, `gradient`).
     pub fn kind_name(&self) -> &'static str {
         match self {
@@ -302,17 +334,22 @@ pub fn build(
     seed: u64,
 ) -> Result<Box<dyn Planner>, PlanError> {
     let bounds = Bounds::new(lo, hi)?;
+    if cfg.threads() == 0 {
+        return Err(PlanError::Config("threads must be at least 1".into()));
+    }
     Ok(match cfg {
         PlannerConfig::RandomShooting {
             horizon,
             samples,
             range,
+            threads,
         } => Box::new(RandomShooting::new(
             bounds,
             *horizon,
             *samples,
             range.as_ref(),
             seed,
+            *threads,
         )?),
         PlannerConfig::Cem {
             horizon,
@@ -322,6 +359,7 @@ pub fn build(
             init_mean,
             init_var,
             alpha,
+            threads,
         } => Box::new(Cem::new(
             bounds,
             cem::CemParams {
@@ -334,11 +372,13 @@ pub fn build(
                 alpha: *alpha,
             },
             seed,
+            *threads,
         )?),
         PlannerConfig::Gradient {
             horizon,
             steps,
             learning_rate,
+            threads: _,
         } => Box::new(GradientDescent::new(
             bounds,
             *horizon,

@@ -1,40 +1,60 @@
 //! Random shooting (thesis Algorithm 3, Nagabandi et al. 2017): K action sequences drawn
 //! uniformly within the bounds (or a narrower ±range), rolled out through the model in
 //! one batch per step, the first action of the cheapest returned.
+//!
+//! The sampling, the batched rollout and the threads are [`Population`]'s; this file is
+//! the algorithm: draw K sequences, score them, take the best one's first action.
 
-use rand::{Rng, SeedableRng};
+use rand::{RngCore, SeedableRng};
 use rand_pcg::Pcg64Mcg;
 
-use super::{
-    argmin_finite, check_dims, Bounds, Dynamics, Fallback, PerDim, Plan, PlanError, Planner,
-    Rollout,
-};
+use super::population::{uniform_pair, Population, Sampler};
+use super::{argmin_finite, check_dims, Bounds, Dynamics, Fallback, PerDim, Plan, PlanError, Planner};
 use crate::cost::Cost;
+
+/// Uniform sampling in `[lo, hi]` per action dimension.
+#[derive(Debug)]
+struct Uniform {
+    lo: Vec<f32>,
+    width: Vec<f32>,
+}
+
+impl Sampler for Uniform {
+    fn sample(&self, rng: &mut Pcg64Mcg, _t: usize, row: &mut [f32]) {
+        let mut d = 0;
+        while d < row.len() {
+            let (a, b) = uniform_pair(rng);
+            row[d] = self.lo[d] + self.width[d] * a;
+            if d + 1 < row.len() {
+                row[d + 1] = self.lo[d + 1] + self.width[d + 1] * b;
+            }
+            d += 2;
+        }
+    }
+}
 
 /// The random-shooting planner.
 #[derive(Debug)]
 pub struct RandomShooting {
     bounds: Bounds,
     /// Sampling interval per action dimension (the bounds ∩ ±range).
-    sample_lo: Vec<f32>,
-    sample_hi: Vec<f32>,
+    uniform: Uniform,
     horizon: usize,
-    samples: usize,
     rng: Pcg64Mcg,
-    seqs: Vec<f32>,
-    costs: Vec<f32>,
-    rollout: Rollout,
+    population: Population,
 }
 
 impl RandomShooting {
     /// A planner with horizon H = `horizon` and K = `samples` sequences; `range` (if
-    /// given) narrows sampling to ±range per dimension within the bounds.
+    /// given) narrows sampling to ±range per dimension within the bounds; the samples are
+    /// rolled out on up to `threads` threads (the result does not depend on it).
     pub fn new(
         bounds: Bounds,
         horizon: usize,
         samples: usize,
         range: Option<&PerDim>,
         seed: u64,
+        threads: usize,
     ) -> Result<RandomShooting, PlanError> {
         if horizon == 0 || samples == 0 {
             return Err(PlanError::Config(
@@ -55,16 +75,16 @@ impl RandomShooting {
                 sample_hi[d] = r[d].clamp(bounds.lo[d], bounds.hi[d]);
             }
         }
+        let width = sample_hi.iter().zip(&sample_lo).map(|(h, l)| h - l).collect();
         Ok(RandomShooting {
-            seqs: vec![0.0; horizon * samples * m],
-            costs: vec![0.0; samples],
+            population: Population::new(samples, horizon, m, threads),
             bounds,
-            sample_lo,
-            sample_hi,
+            uniform: Uniform {
+                lo: sample_lo,
+                width,
+            },
             horizon,
-            samples,
             rng: Pcg64Mcg::seed_from_u64(seed),
-            rollout: Rollout::default(),
         })
     }
 }
@@ -81,28 +101,13 @@ impl Planner for RandomShooting {
         if !x0.iter().all(|v| v.is_finite()) {
             return Ok(self.bounds.fallback(Fallback::NonFiniteState));
         }
-        let m = self.bounds.dim();
-        for row in self.seqs.chunks_exact_mut(m) {
-            for ((u, l), h) in row.iter_mut().zip(&self.sample_lo).zip(&self.sample_hi) {
-                *u = l + (h - l) * self.rng.gen::<f32>();
-            }
-        }
-        self.bounds.clamp_rows(&mut self.seqs);
-        let k = self.samples;
-        self.rollout.costs(
-            model,
-            cost,
-            x0,
-            &self.seqs,
-            k,
-            self.horizon,
-            m,
-            &mut self.costs,
-        );
-        match argmin_finite(&self.costs) {
+        let seed = self.rng.next_u64();
+        let pop = &mut self.population;
+        pop.sample_and_evaluate(model, cost, x0, &self.bounds, seed, &self.uniform);
+        match argmin_finite(pop.costs()) {
             Some(j) => Ok(Plan {
-                action: self.seqs[j * m..(j + 1) * m].to_vec(),
-                predicted_cost: self.costs[j],
+                action: pop.action(j, 0).to_vec(),
+                predicted_cost: pop.costs()[j],
                 fallback: None,
             }),
             None => Ok(self.bounds.fallback(Fallback::NonFiniteCost)),
