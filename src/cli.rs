@@ -8,7 +8,11 @@ use clap::{Parser, Subcommand};
 use crate::config;
 
 #[derive(Parser, Debug)]
-#[command(name = "mbmpc", version, about = "Model-based RL with MPC over a learned dynamics model, as LCM processes around a MuJoCo plant")]
+#[command(
+    name = "mbmpc",
+    version,
+    about = "Model-based RL with MPC over a learned dynamics model, as LCM processes around a MuJoCo plant"
+)]
 pub struct Cli {
     #[command(subcommand)]
     pub command: Cmd,
@@ -64,6 +68,18 @@ pub enum Cmd {
         #[arg(long)]
         quiet: bool,
     },
+    /// Times the planners on the thesis' settings beside the machine's matmul rate.
+    Bench {
+        /// Print one JSON object instead of the table.
+        #[arg(long)]
+        json: bool,
+        /// Threads per planner (and for the roofline). Default 1.
+        #[arg(long, default_value_t = 1)]
+        threads: usize,
+        /// Timed plans per planner after the warm-up. Default 200.
+        #[arg(long, default_value_t = 200)]
+        plans: usize,
+    },
     /// Measures the target joint positions and tracked points of a keyframe.
     Targets {
         config: PathBuf,
@@ -83,7 +99,11 @@ pub fn main_result(cli: Cli) -> Result<()> {
             crate::proc::install_signal_handlers();
             crate::control::run(&config::load(&c, &sets)?.config)
         }
-        Cmd::Log { config: c, out, sets } => {
+        Cmd::Log {
+            config: c,
+            out,
+            sets,
+        } => {
             crate::proc::install_signal_handlers();
             crate::logger::run(&config::load(&c, &sets)?.config, &out)
         }
@@ -94,7 +114,13 @@ pub fn main_result(cli: Cli) -> Result<()> {
             iteration,
             no_publish,
             sets,
-        } => crate::train_cmd::run(&config::load(&c, &sets)?.config, &data, &out, iteration, !no_publish),
+        } => crate::train_cmd::run(
+            &config::load(&c, &sets)?.config,
+            &data,
+            &out,
+            iteration,
+            !no_publish,
+        ),
         Cmd::Run {
             config: c,
             out,
@@ -104,7 +130,22 @@ pub fn main_result(cli: Cli) -> Result<()> {
             let opts = crate::run::RunOptions { out, sets, quiet };
             crate::run::run(&c, &opts).map(|_| ())
         }
-        Cmd::Targets { config: c, keyframe } => {
+        Cmd::Bench {
+            json,
+            threads,
+            plans,
+        } => {
+            let opts = crate::bench::BenchOptions {
+                threads,
+                plans,
+                ..Default::default()
+            };
+            crate::bench::main(&opts, json)
+        }
+        Cmd::Targets {
+            config: c,
+            keyframe,
+        } => {
             let cfg = config::load(&c, &[])?.config;
             let (q, p) = crate::sim::plant::measure_targets(&cfg.plant, &keyframe)?;
             println!("q_r = {q:?}");

@@ -2,6 +2,7 @@
 //! model (Kivi's thesis, after Nagabandi et al. 2017 and Chua et al. 2018), built as LCM
 //! processes around a MuJoCo plant. See ARCHITECTURE.md for where to start reading.
 
+pub mod bench;
 pub mod cli;
 pub mod config;
 pub mod control;

@@ -3,7 +3,7 @@
 //! s' = s + f(s, u) (eq. 3.6). Also the [`Dynamics`] trait the planners are generic over,
 //! so that tests can plan over analytic models.
 
-use super::mlp::{Mlp, Workspace};
+use super::mlp::{with_wide_vectors, Mlp, Workspace};
 use super::ModelError;
 
 /// Standard deviations below this are replaced by 1 (the feature is left unscaled), so a
@@ -227,12 +227,17 @@ impl DynamicsModel {
     }
 
     /// Fills the network input for n rows: ([x, u] − mean) / std.
+    #[inline(always)]
     fn fill_input(&self, xs: &[f32], us: &[f32], n: usize, ws: &mut Workspace) {
         let (s, m) = (self.state_dim, self.action_dim);
+        // Multiplying by 1/std (computed once per call) instead of dividing every value.
+        let mut inv_std = std::mem::take(&mut ws.scratch2);
+        inv_std.clear();
+        inv_std.extend(self.input_norm.std.iter().map(|sd| 1.0 / sd));
         let input = self.mlp.input_buffer(n, ws);
-        let (mean, std) = (&self.input_norm.mean, &self.input_norm.std);
+        let mean = &self.input_norm.mean;
         let (mean_x, mean_u) = mean.split_at(s);
-        let (std_x, std_u) = std.split_at(s);
+        let (inv_x, inv_u) = inv_std.split_at(s);
         for (i, (row, x)) in input
             .chunks_exact_mut(s + m)
             .zip(xs.chunks_exact(s))
@@ -241,13 +246,14 @@ impl DynamicsModel {
         {
             let u = &us[i * m..(i + 1) * m];
             let (row_x, row_u) = row.split_at_mut(s);
-            for (((r, v), mu), sd) in row_x.iter_mut().zip(x).zip(mean_x).zip(std_x) {
-                *r = (v - mu) / sd;
+            for (((r, v), mu), inv) in row_x.iter_mut().zip(x).zip(mean_x).zip(inv_x) {
+                *r = (v - mu) * inv;
             }
-            for (((r, v), mu), sd) in row_u.iter_mut().zip(u).zip(mean_u).zip(std_u) {
-                *r = (v - mu) / sd;
+            for (((r, v), mu), inv) in row_u.iter_mut().zip(u).zip(mean_u).zip(inv_u) {
+                *r = (v - mu) * inv;
             }
         }
+        ws.scratch2 = inv_std;
     }
 
     /// Predicted next states x' = x + f(x, u) (eq. 3.6) for n rows, into `out_next`
@@ -283,6 +289,21 @@ impl DynamicsModel {
         out_next: &mut [f32],
         ws: &mut Workspace,
     ) {
+        with_wide_vectors(
+            #[inline(always)]
+            || self.step_body(xs, us, n, out_next, ws),
+        );
+    }
+
+    #[inline(always)]
+    fn step_body(
+        &self,
+        xs: &[f32],
+        us: &[f32],
+        n: usize,
+        out_next: &mut [f32],
+        ws: &mut Workspace,
+    ) {
         let s = self.state_dim;
         self.fill_input(xs, us, n, ws);
         let delta = self.mlp.forward_in_place(n, ws);
@@ -292,8 +313,8 @@ impl DynamicsModel {
             .zip(xs.chunks_exact(s))
             .zip(delta.chunks_exact(s))
         {
-            for j in 0..s {
-                out[j] = x[j] + d[j] * std[j] + mean[j];
+            for ((((o, x), d), sd), mu) in out.iter_mut().zip(x).zip(d).zip(std).zip(mean) {
+                *o = x + d * sd + mu;
             }
         }
     }

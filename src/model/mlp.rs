@@ -62,6 +62,8 @@ pub struct Workspace {
     pub(crate) grad_input: Vec<f32>,
     /// Free scratch for callers of the MLP (e.g. the de-normalised output gradient).
     pub(crate) scratch: Vec<f32>,
+    /// Second free scratch for callers (e.g. reciprocal standard deviations).
+    pub(crate) scratch2: Vec<f32>,
     /// Row count of the last forward pass.
     pub(crate) rows: usize,
 }
@@ -133,6 +135,233 @@ fn gemm(
             rsc as isize,
             1,
         );
+    }
+}
+
+/// `c = a · b` for row-major `a` (m × k), `b` (k × n) and `c` (m × n), through the same
+/// kernels as the MLP's passes (the `bench` roofline measures this).
+///
+/// # Panics
+/// If a slice is shorter than its shape.
+pub fn matmul(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], c: &mut [f32]) {
+    gemm(m, k, n, a, (k, 1), b, (n, 1), 0.0, c, n);
+}
+
+/// Runs `f` compiled for the widest vector instructions this CPU has (AVX-512 or AVX2
+/// with FMA, detected at run time; plain otherwise), so that the elementwise loops `f`
+/// inlines (normalisation, cost terms, sampling) are vectorised as wide as the matrix
+/// kernels. Only what `f` inlines benefits; the arithmetic it asks for is the same.
+#[inline(always)]
+pub fn with_wide_vectors<R>(f: impl FnOnce() -> R) -> R {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::is_x86_feature_detected as has;
+        if has!("avx512f") {
+            // SAFETY: the CPU has the feature the function is compiled for.
+            return unsafe { wide::avx512(f) };
+        }
+        if has!("avx2") && has!("fma") {
+            // SAFETY: as above.
+            return unsafe { wide::avx2(f) };
+        }
+    }
+    f()
+}
+
+#[cfg(target_arch = "x86_64")]
+mod wide {
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn avx512<R>(f: impl FnOnce() -> R) -> R {
+        f()
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn avx2<R>(f: impl FnOnce() -> R) -> R {
+        f()
+    }
+}
+
+/// `out = in · W + b` for `n` rows of `layer` through the tiled kernels of the forward
+/// pass, if this CPU and the layer's width have one (returns false otherwise and leaves
+/// `out` alone). The `bench` roofline measures this beside [`matmul`].
+pub fn dense_product(n: usize, layer: &Layer, input: &[f32], out: &mut [f32]) -> bool {
+    tiles::dense_layer(n, layer, input, false, out)
+}
+
+/// A dense layer `out = act(in · W + b)` for many rows without packing either operand:
+/// W's rows are already contiguous panels, so a register tile of R rows × C columns
+/// accumulates `in[r, i] · W[i, c..c + C]` over i with the weights streaming from L1, and
+/// the bias and ReLU are applied to the tile before it is stored. Compiled for AVX-512 or
+/// AVX2 with FMA when the CPU has them (detected at run time); elsewhere, or for widths
+/// the tiles do not divide, the caller falls back to `sgemm`. Each output element is the
+/// same FMA chain over i in order whatever tile it falls in, so a row's result does not
+/// depend on the other rows of the call.
+mod tiles {
+    use super::Layer;
+
+    /// Computes the layer into `out` (n × outputs) and returns true, or returns false
+    /// (touching nothing) when no tiled kernel fits this CPU and shape.
+    pub(super) fn dense_layer(
+        n: usize,
+        layer: &Layer,
+        input: &[f32],
+        relu: bool,
+        out: &mut [f32],
+    ) -> bool {
+        let (k, c) = (layer.inputs, layer.outputs);
+        if k == 0
+            || input.len() < n * k
+            || out.len() < n * c
+            || layer.weights.len() < k * c
+            || layer.bias.len() < c
+        {
+            return false;
+        }
+        #[cfg(target_arch = "x86_64")]
+        {
+            use std::arch::is_x86_feature_detected as has;
+            let p = x86::Panel {
+                n,
+                k,
+                cols: c,
+                a: input.as_ptr(),
+                w: layer.weights.as_ptr(),
+                bias: layer.bias.as_ptr(),
+                out: out.as_mut_ptr(),
+                relu,
+            };
+            // SAFETY: the CPU has the features each function is compiled for, the slice
+            // lengths were checked above, and each call's column panel divides `c`.
+            unsafe {
+                if has!("avx512f") {
+                    if c % 64 == 0 {
+                        x86::avx512::<6, 4>(&p);
+                        return true;
+                    }
+                    if c % 32 == 0 {
+                        x86::avx512::<12, 2>(&p);
+                        return true;
+                    }
+                    if c % 16 == 0 {
+                        x86::avx512::<12, 1>(&p);
+                        return true;
+                    }
+                }
+                if has!("avx2") && has!("fma") && c % 16 == 0 {
+                    x86::avx2::<6, 2>(&p);
+                    return true;
+                }
+            }
+        }
+        let _ = (n, input, relu, out);
+        false
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    mod x86 {
+        use std::arch::x86_64::*;
+
+        /// One layer's operands as raw pointers (lengths checked by the caller).
+        pub(in super::super) struct Panel {
+            pub n: usize,
+            pub k: usize,
+            pub cols: usize,
+            pub a: *const f32,
+            pub w: *const f32,
+            pub bias: *const f32,
+            pub out: *mut f32,
+            pub relu: bool,
+        }
+
+        /// Tiles of R rows × 16·V columns in zmm registers.
+        #[target_feature(enable = "avx512f")]
+        pub(in super::super) unsafe fn avx512<const R: usize, const V: usize>(p: &Panel) {
+            for c0 in (0..p.cols).step_by(16 * V) {
+                let mut r0 = 0;
+                while r0 + R <= p.n {
+                    tile512::<R, V>(p, r0, c0);
+                    r0 += R;
+                }
+                while r0 < p.n {
+                    tile512::<1, V>(p, r0, c0);
+                    r0 += 1;
+                }
+            }
+        }
+
+        #[inline(always)]
+        unsafe fn tile512<const R: usize, const V: usize>(p: &Panel, r0: usize, c0: usize) {
+            let mut acc = [[_mm512_setzero_ps(); V]; R];
+            for i in 0..p.k {
+                let wp = p.w.add(i * p.cols + c0);
+                let mut wv = [_mm512_setzero_ps(); V];
+                for (v, w) in wv.iter_mut().enumerate() {
+                    *w = _mm512_loadu_ps(wp.add(16 * v));
+                }
+                for (r, acc_r) in acc.iter_mut().enumerate() {
+                    let av = _mm512_set1_ps(*p.a.add((r0 + r) * p.k + i));
+                    for (x, w) in acc_r.iter_mut().zip(&wv) {
+                        *x = _mm512_fmadd_ps(av, *w, *x);
+                    }
+                }
+            }
+            let zero = _mm512_setzero_ps();
+            for v in 0..V {
+                let b = _mm512_loadu_ps(p.bias.add(c0 + 16 * v));
+                for (r, acc_r) in acc.iter().enumerate() {
+                    let mut z = _mm512_add_ps(acc_r[v], b);
+                    if p.relu {
+                        z = _mm512_max_ps(z, zero);
+                    }
+                    _mm512_storeu_ps(p.out.add((r0 + r) * p.cols + c0 + 16 * v), z);
+                }
+            }
+        }
+
+        /// Tiles of R rows × 8·V columns in ymm registers.
+        #[target_feature(enable = "avx2,fma")]
+        pub(in super::super) unsafe fn avx2<const R: usize, const V: usize>(p: &Panel) {
+            for c0 in (0..p.cols).step_by(8 * V) {
+                let mut r0 = 0;
+                while r0 + R <= p.n {
+                    tile256::<R, V>(p, r0, c0);
+                    r0 += R;
+                }
+                while r0 < p.n {
+                    tile256::<1, V>(p, r0, c0);
+                    r0 += 1;
+                }
+            }
+        }
+
+        #[inline(always)]
+        unsafe fn tile256<const R: usize, const V: usize>(p: &Panel, r0: usize, c0: usize) {
+            let mut acc = [[_mm256_setzero_ps(); V]; R];
+            for i in 0..p.k {
+                let wp = p.w.add(i * p.cols + c0);
+                let mut wv = [_mm256_setzero_ps(); V];
+                for (v, w) in wv.iter_mut().enumerate() {
+                    *w = _mm256_loadu_ps(wp.add(8 * v));
+                }
+                for (r, acc_r) in acc.iter_mut().enumerate() {
+                    let av = _mm256_set1_ps(*p.a.add((r0 + r) * p.k + i));
+                    for (x, w) in acc_r.iter_mut().zip(&wv) {
+                        *x = _mm256_fmadd_ps(av, *w, *x);
+                    }
+                }
+            }
+            let zero = _mm256_setzero_ps();
+            for v in 0..V {
+                let b = _mm256_loadu_ps(p.bias.add(c0 + 8 * v));
+                for (r, acc_r) in acc.iter().enumerate() {
+                    let mut z = _mm256_add_ps(acc_r[v], b);
+                    if p.relu {
+                        z = _mm256_max_ps(z, zero);
+                    }
+                    _mm256_storeu_ps(p.out.add((r0 + r) * p.cols + c0 + 8 * v), z);
+                }
+            }
+        }
     }
 }
 
@@ -385,8 +614,9 @@ impl Mlp {
             let input = &done[l];
             let out = &mut rest[0];
             resize(out, n * layer.outputs);
-            for row in out.chunks_exact_mut(layer.outputs) {
-                row.copy_from_slice(&layer.bias);
+            let relu = l + 1 < self.layers.len();
+            if n > SMALL_ROWS && tiles::dense_layer(n, layer, input, relu, out) {
+                continue;
             }
             gemm(
                 n,
@@ -396,13 +626,15 @@ impl Mlp {
                 (layer.inputs, 1),
                 &layer.weights,
                 (layer.outputs, 1),
-                1.0,
+                0.0,
                 out,
                 layer.outputs,
             );
-            if l + 1 < self.layers.len() {
-                for v in out.iter_mut() {
-                    *v = v.max(0.0);
+            // Bias and (for hidden layers) the ReLU in one pass over the product.
+            for row in out.chunks_exact_mut(layer.outputs) {
+                for (v, b) in row.iter_mut().zip(&layer.bias) {
+                    let z = *v + b;
+                    *v = if relu { z.max(0.0) } else { z };
                 }
             }
         }

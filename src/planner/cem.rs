@@ -23,13 +23,15 @@ use super::{
 };
 use crate::cost::Cost;
 
-/// `u = mean + sd · N(0, 1)` per step and dimension (H × m each).
+/// `u = mean + sd · N(0, 1)` per step and dimension (H × m each), clipped to the bounds.
 struct Gaussian<'a> {
     mean: &'a [f32],
     sd: &'a [f32],
+    bounds: &'a Bounds,
 }
 
 impl Sampler for Gaussian<'_> {
+    #[inline(always)]
     fn sample(&self, rng: &mut Pcg64Mcg, t: usize, row: &mut [f32]) {
         let m = row.len();
         let (mean, sd) = (&self.mean[t * m..(t + 1) * m], &self.sd[t * m..(t + 1) * m]);
@@ -37,6 +39,7 @@ impl Sampler for Gaussian<'_> {
             let z: f32 = StandardNormal.sample(rng);
             *u = mu + sd * z;
         }
+        self.bounds.clamp_rows(row);
     }
 }
 
@@ -185,9 +188,10 @@ impl Planner for Cem {
             let sampler = Gaussian {
                 mean: &self.mean,
                 sd: &self.sd,
+                bounds: &self.bounds,
             };
             let pop = &mut self.population;
-            pop.sample_and_evaluate(model, cost, x0, &self.bounds, seed, &sampler);
+            pop.sample_and_evaluate(model, cost, x0, seed, &sampler);
             let costs = pop.costs();
             let Some(j) = argmin_finite(costs) else {
                 best = None;

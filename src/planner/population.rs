@@ -12,15 +12,17 @@
 use rand::{RngCore, SeedableRng};
 use rand_pcg::Pcg64Mcg;
 
-use super::{Bounds, Dynamics, Rollout};
+use super::{Dynamics, Rollout};
 use crate::cost::Cost;
+use crate::model::mlp::with_wide_vectors;
 
 /// Fewest rows per block: below this a block's product is too thin to be worth a thread.
 const MIN_BLOCK_ROWS: usize = 64;
 /// Most blocks per population (enough to share among a few cores).
 const MAX_BLOCKS: usize = 8;
 
-/// A sampler writes one action row (m values) for horizon step `t` from `rng`.
+/// A sampler writes one action row (m values) for horizon step `t` from `rng`, finite
+/// and within the planner's bounds.
 pub(crate) trait Sampler: Sync {
     /// Fills `row` with the action of step `t`.
     fn sample(&self, rng: &mut Pcg64Mcg, t: usize, row: &mut [f32]);
@@ -38,6 +40,20 @@ struct Block {
     /// Total cost V of each sequence.
     costs: Vec<f32>,
     rollout: Rollout,
+}
+
+impl Block {
+    /// Draws the block's sequences from the stream of `seed` and block index `b`.
+    #[inline(always)]
+    fn sample<S: Sampler>(&mut self, seed: u64, b: usize, h: usize, m: usize, sampler: &S) {
+        let mut rng = Pcg64Mcg::seed_from_u64(block_seed(seed, b));
+        for t in 0..h {
+            let rows = &mut self.seqs[t * self.len * m..(t + 1) * self.len * m];
+            for row in rows.chunks_exact_mut(m) {
+                sampler.sample(&mut rng, t, row);
+            }
+        }
+    }
 }
 
 /// K sequences of H actions of dimension m, in blocks.
@@ -86,28 +102,23 @@ impl Population {
         }
     }
 
-    /// Samples every sequence with `sampler` (block b from the stream of `seed` and b),
-    /// clamps them into `bounds` and rolls them out from `x0`; afterwards
+    /// Samples every sequence with `sampler` (block b from the stream of `seed` and b) and
+    /// rolls them out from `x0`; afterwards
     /// [`Population::costs`] holds each sequence's V (+inf when not finite).
     pub(crate) fn sample_and_evaluate<S: Sampler>(
         &mut self,
         model: &dyn Dynamics,
         cost: &Cost,
         x0: &[f32],
-        bounds: &Bounds,
         seed: u64,
         sampler: &S,
     ) {
         let (h, m) = (self.horizon, self.m);
         let work = |b: usize, block: &mut Block| {
-            let mut rng = Pcg64Mcg::seed_from_u64(block_seed(seed, b));
-            for t in 0..h {
-                let rows = &mut block.seqs[t * block.len * m..(t + 1) * block.len * m];
-                for row in rows.chunks_exact_mut(m) {
-                    sampler.sample(&mut rng, t, row);
-                }
-            }
-            bounds.clamp_rows(&mut block.seqs);
+            with_wide_vectors(
+                #[inline(always)]
+                || block.sample(seed, b, h, m, sampler),
+            );
             block.rollout.costs(
                 model,
                 cost,

@@ -9,26 +9,29 @@ use rand::{RngCore, SeedableRng};
 use rand_pcg::Pcg64Mcg;
 
 use super::population::{uniform_pair, Population, Sampler};
-use super::{argmin_finite, check_dims, Bounds, Dynamics, Fallback, PerDim, Plan, PlanError, Planner};
+use super::{
+    argmin_finite, check_dims, Bounds, Dynamics, Fallback, PerDim, Plan, PlanError, Planner,
+};
 use crate::cost::Cost;
 
-/// Uniform sampling in `[lo, hi]` per action dimension.
+/// Uniform sampling in `[lo, lo + width]` per action dimension (within the bounds).
 #[derive(Debug)]
 struct Uniform {
     lo: Vec<f32>,
     width: Vec<f32>,
+    hi: Vec<f32>,
 }
 
 impl Sampler for Uniform {
+    #[inline(always)]
     fn sample(&self, rng: &mut Pcg64Mcg, _t: usize, row: &mut [f32]) {
-        let mut d = 0;
-        while d < row.len() {
+        for (d, pair) in row.chunks_mut(2).enumerate() {
             let (a, b) = uniform_pair(rng);
-            row[d] = self.lo[d] + self.width[d] * a;
-            if d + 1 < row.len() {
-                row[d + 1] = self.lo[d + 1] + self.width[d + 1] * b;
+            for (j, (u, r)) in pair.iter_mut().zip([a, b]).enumerate() {
+                let i = 2 * d + j;
+                // `min` guards the rounding of lo + width · r against passing hi.
+                *u = (self.lo[i] + self.width[i] * r).min(self.hi[i]);
             }
-            d += 2;
         }
     }
 }
@@ -75,13 +78,18 @@ impl RandomShooting {
                 sample_hi[d] = r[d].clamp(bounds.lo[d], bounds.hi[d]);
             }
         }
-        let width = sample_hi.iter().zip(&sample_lo).map(|(h, l)| h - l).collect();
+        let width = sample_hi
+            .iter()
+            .zip(&sample_lo)
+            .map(|(h, l)| h - l)
+            .collect();
         Ok(RandomShooting {
             population: Population::new(samples, horizon, m, threads),
             bounds,
             uniform: Uniform {
                 lo: sample_lo,
                 width,
+                hi: sample_hi,
             },
             horizon,
             rng: Pcg64Mcg::seed_from_u64(seed),
@@ -103,7 +111,7 @@ impl Planner for RandomShooting {
         }
         let seed = self.rng.next_u64();
         let pop = &mut self.population;
-        pop.sample_and_evaluate(model, cost, x0, &self.bounds, seed, &self.uniform);
+        pop.sample_and_evaluate(model, cost, x0, seed, &self.uniform);
         match argmin_finite(pop.costs()) {
             Some(j) => Ok(Plan {
                 action: pop.action(j, 0).to_vec(),

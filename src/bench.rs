@@ -1,0 +1,528 @@
+//! `mbmpc bench`: times each planner's `plan()` on the thesis' settings over models of the
+//! thesis' shapes with fixed random weights, beside the machine's f32 matrix-product rate
+//! on products of the same shapes (the roofline the planners' work is bounded by).
+//!
+//! The work per plan is known exactly: every model evaluation is one pass of the MLP, whose
+//! matrix products cost `2 · Σ inputs · outputs` FLOPs per row (biases, activations, the
+//! cost and the sampling are not counted). Random shooting evaluates K · H rows; CEM
+//! iterations · K · H plus H for scoring its mean; gradient descent, per step, a forward
+//! and a backward (input-gradient) pass over H rows, plus a final forward pass.
+
+use std::time::Instant;
+
+use rand::{Rng, SeedableRng};
+use rand_pcg::Pcg64Mcg;
+use serde::Serialize;
+use thiserror::Error;
+
+use crate::cost::{Cost, CostConfig, CostError};
+use crate::model::mlp::{dense_product, matmul, Layer};
+use crate::model::{DynamicsModel, Mlp, ModelError, Normalizer, WeightInit};
+use crate::planner::{self, PerDim, PlanError, PlannerConfig};
+
+/// Errors of the benchmark (all of them bugs in its fixed settings).
+#[derive(Debug, Error)]
+pub enum BenchError {
+    /// A planner could not be built or failed to plan.
+    #[error("bench: {0}")]
+    Plan(#[from] PlanError),
+    /// The model could not be built.
+    #[error("bench: {0}")]
+    Model(#[from] ModelError),
+    /// The cost could not be built.
+    #[error("bench: {0}")]
+    Cost(#[from] CostError),
+    /// The cost text did not parse.
+    #[error("bench: cost: {0}")]
+    CostParse(#[from] toml::de::Error),
+    /// Fewer than one timed plan was asked for.
+    #[error("bench: --plans must be at least 1")]
+    NoPlans,
+}
+
+/// What to run.
+#[derive(Clone, Debug)]
+pub struct BenchOptions {
+    /// Threads each planner (and the roofline) may use. Default 1.
+    pub threads: usize,
+    /// Timed plans per planner, after the warm-up. Default 200.
+    pub plans: usize,
+    /// Untimed plans before the timed ones. Default 20.
+    pub warmup: usize,
+    /// Only the planners whose "task/planner" name contains this (for profiling).
+    /// Default: all.
+    pub only: Option<String>,
+}
+
+impl Default for BenchOptions {
+    fn default() -> BenchOptions {
+        BenchOptions {
+            threads: 1,
+            plans: 200,
+            warmup: 20,
+            only: None,
+        }
+    }
+}
+
+/// The matrix-product rate on one task's layer shapes.
+#[derive(Clone, Debug, Serialize)]
+pub struct Roofline {
+    /// Task name.
+    pub task: &'static str,
+    /// Layer widths `[in, hidden.., out]`.
+    pub layers: Vec<usize>,
+    /// Rows of the fastest product measured (the planner's population or one block of it).
+    pub rows: usize,
+    /// f32 GFLOP/s of `rows × in` through every layer's product, no bias or activation.
+    pub gflops: f64,
+}
+
+/// One planner's timing.
+#[derive(Clone, Debug, Serialize)]
+pub struct PlannerTiming {
+    /// Task name ("insertion", "cartpole").
+    pub task: &'static str,
+    /// Planner kind.
+    pub planner: &'static str,
+    /// Its settings, e.g. "K=2000 H=10".
+    pub setting: String,
+    /// Median wall time of one plan, ms.
+    pub median_ms: f64,
+    /// 90th percentile, ms.
+    pub p90_ms: f64,
+    /// Mean ms per plan.
+    pub mean_ms: f64,
+    /// Plans per second over the timed plans (1000 / mean_ms).
+    pub plans_per_second: f64,
+    /// FLOPs of the MLP's matrix products in one plan.
+    pub flops_per_plan: f64,
+    /// Achieved GFLOP/s at the median time.
+    pub gflops: f64,
+    /// `gflops` as a fraction of the task's roofline.
+    pub roofline_fraction: f64,
+    /// The thesis' ms per control step for this planner, where it gives one.
+    pub thesis_ms: Option<f64>,
+}
+
+/// Everything one `mbmpc bench` measured.
+#[derive(Clone, Debug, Serialize)]
+pub struct BenchReport {
+    /// Threads.
+    pub threads: usize,
+    /// Timed plans per planner.
+    pub plans: usize,
+    /// Untimed warm-up plans per planner.
+    pub warmup: usize,
+    /// The matrix-product rate per task.
+    pub roofline: Vec<Roofline>,
+    /// Per planner.
+    pub planners: Vec<PlannerTiming>,
+}
+
+/// A task's shapes, model, cost, bounds, start state and planner settings.
+struct Task {
+    name: &'static str,
+    layers: Vec<usize>,
+    model: DynamicsModel,
+    cost: Cost,
+    lo: Vec<f32>,
+    hi: Vec<f32>,
+    x0: Vec<f32>,
+    planners: Vec<(PlannerConfig, Option<f64>)>,
+}
+
+const INSERTION_COST: &str = r#"
+[[terms]]
+kind = "state_quadratic"
+indices = [14, 15, 16, 17, 18, 19, 20, 21, 22]
+target = [0.5, 0.1, 0.3, 0.5, 0.12, 0.3, 0.5, 0.1, 0.32]
+[[terms]]
+kind = "state_quadratic"
+indices = [0, 1, 2, 3, 4, 5, 6]
+target = [0.1, -0.4, 0.2, 0.3, 0.0, 0.5, -0.1]
+[[terms]]
+kind = "state_quadratic"
+indices = [7, 8, 9, 10, 11, 12, 13]
+weight = 0.02
+[[terms]]
+kind = "action_quadratic"
+weight = 0.001
+[[terms]]
+kind = "log_distance"
+indices = [14, 15, 16, 17, 18, 19, 20, 21, 22]
+target = [0.5, 0.1, 0.3, 0.5, 0.12, 0.3, 0.5, 0.1, 0.32]
+alpha = 1e-5
+"#;
+
+const CARTPOLE_COST: &str = r#"
+[[terms]]
+kind = "state_quadratic"
+indices = [0, 1]
+weights = [1.0, 1e6]
+[[terms]]
+kind = "action_quadratic"
+weight = 0.1
+"#;
+
+/// A model of the given shape with Glorot weights from a fixed seed; its output is
+/// scaled to small state changes (output std 0.01) as a trained model's would be.
+fn model(state_dim: usize, action_dim: usize, hidden: usize) -> Result<DynamicsModel, BenchError> {
+    let mut rng = Pcg64Mcg::seed_from_u64(0);
+    let layers = [state_dim + action_dim, hidden, state_dim];
+    let mlp = Mlp::init(&layers, WeightInit::GlorotUniform, &mut rng);
+    let mut input_norm = Normalizer::identity(state_dim + action_dim);
+    for sd in input_norm.std.iter_mut() {
+        *sd = rng.gen_range(0.5..2.0);
+    }
+    let output_norm = Normalizer {
+        mean: vec![0.0; state_dim],
+        std: vec![0.01; state_dim],
+    };
+    Ok(DynamicsModel::new(
+        state_dim,
+        action_dim,
+        input_norm,
+        output_norm,
+        mlp,
+    )?)
+}
+
+fn cost(text: &str, state_dim: usize, action_dim: usize) -> Result<Cost, BenchError> {
+    let cfg: CostConfig = toml::from_str(text)?;
+    Ok(Cost::new(&cfg, state_dim, action_dim)?)
+}
+
+fn shooting(horizon: usize, samples: usize) -> PlannerConfig {
+    PlannerConfig::RandomShooting {
+        horizon,
+        samples,
+        range: None,
+        threads: 1,
+    }
+}
+
+fn cem(horizon: usize, samples: usize, elites: usize, init_var: PerDim) -> PlannerConfig {
+    PlannerConfig::Cem {
+        horizon,
+        samples,
+        elites,
+        iterations: 4,
+        init_mean: PerDim::Scalar(0.0),
+        init_var,
+        alpha: 0.0,
+        threads: 1,
+    }
+}
+
+fn gradient(horizon: usize, steps: usize) -> PlannerConfig {
+    PlannerConfig::Gradient {
+        horizon,
+        steps,
+        learning_rate: 0.5,
+        threads: 1,
+    }
+}
+
+/// The thesis' two tasks (4.3, 4.4) with its planner settings and its timings (Tables 4.1
+/// and 4.2 give the insertion task's ms per step).
+fn tasks() -> Result<Vec<Task>, BenchError> {
+    let lo = vec![-6.0f32, -6.0, -6.0, -2.0, -1.0, -1.0, -1.0];
+    let hi = lo.iter().map(|v| -v).collect();
+    let mut rng = Pcg64Mcg::seed_from_u64(1);
+    let x0 = (0..32).map(|_| rng.gen_range(-0.5..0.5)).collect();
+    let insertion = Task {
+        name: "insertion",
+        layers: vec![39, 64, 32],
+        model: model(32, 7, 64)?,
+        cost: cost(INSERTION_COST, 32, 7)?,
+        lo,
+        hi,
+        x0,
+        planners: vec![
+            (shooting(10, 2000), Some(31.6)),
+            (
+                cem(
+                    10,
+                    200,
+                    10,
+                    PerDim::Vector(vec![36.0, 36.0, 36.0, 4.0, 1.0, 1.0, 1.0]),
+                ),
+                Some(38.5),
+            ),
+            (gradient(10, 9), Some(43.1)),
+        ],
+    };
+    let cartpole = Task {
+        name: "cartpole",
+        layers: vec![5, 32, 4],
+        model: model(4, 1, 32)?,
+        cost: cost(CARTPOLE_COST, 4, 1)?,
+        lo: vec![-10.0],
+        hi: vec![10.0],
+        x0: vec![0.01, -0.02, 0.005, 0.01],
+        planners: vec![
+            (shooting(8, 20), None),
+            (cem(8, 10, 5, PerDim::Scalar(25.0)), None),
+            (gradient(5, 3), None),
+        ],
+    };
+    Ok(vec![insertion, cartpole])
+}
+
+/// FLOPs of the matrix products of one MLP pass over one row.
+fn flops_per_row(layers: &[usize]) -> f64 {
+    layers.windows(2).map(|w| 2.0 * (w[0] * w[1]) as f64).sum()
+}
+
+/// FLOPs of the matrix products of one plan.
+fn flops_per_plan(cfg: &PlannerConfig, layers: &[usize]) -> f64 {
+    let row = flops_per_row(layers);
+    match cfg {
+        PlannerConfig::RandomShooting {
+            horizon, samples, ..
+        } => (samples * horizon) as f64 * row,
+        PlannerConfig::Cem {
+            horizon,
+            samples,
+            iterations,
+            ..
+        } => ((iterations * samples + 1) * horizon) as f64 * row,
+        PlannerConfig::Gradient { horizon, steps, .. } => ((2 * steps + 1) * horizon) as f64 * row,
+    }
+}
+
+fn setting(cfg: &PlannerConfig) -> String {
+    match cfg {
+        PlannerConfig::RandomShooting {
+            horizon, samples, ..
+        } => format!("K={samples} H={horizon}"),
+        PlannerConfig::Cem {
+            horizon,
+            samples,
+            elites,
+            iterations,
+            ..
+        } => format!("{samples}x{iterations} e={elites} H={horizon}"),
+        PlannerConfig::Gradient { horizon, steps, .. } => format!("{steps} steps H={horizon}"),
+    }
+}
+
+/// Sorted sample's value at quantile `q` (nearest rank).
+fn quantile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return 0.0;
+    }
+    let i = ((sorted.len() as f64 * q).ceil() as usize).clamp(1, sorted.len()) - 1;
+    sorted[i]
+}
+
+/// The rate of the pure products `rows × layers[0]` through every layer on `threads`
+/// threads, each with its own rows: the median over rounds of total FLOPs / wall time,
+/// for the faster of `sgemm` and the MLP's tiled kernel (zero bias, no activation).
+fn product_rate(layers: &[usize], rows: usize, threads: usize) -> f64 {
+    let per_thread = rows.div_ceil(threads).max(1);
+    let mut rng = Pcg64Mcg::seed_from_u64(2);
+    let dense: Vec<Layer> = layers
+        .windows(2)
+        .map(|w| Layer {
+            inputs: w[0],
+            outputs: w[1],
+            weights: (0..w[0] * w[1]).map(|_| rng.gen_range(-0.3..0.3)).collect(),
+            bias: vec![0.0; w[1]],
+        })
+        .collect();
+    let input: Vec<f32> = (0..per_thread * layers[0])
+        .map(|_| rng.gen_range(-1.0..1.0))
+        .collect();
+    let flops = flops_per_row(layers) * (per_thread * threads) as f64;
+    // Repetitions per round: about 2 ms of work at 30 GFLOP/s per thread.
+    let reps = ((60e6 / (flops / threads as f64)).ceil() as usize).clamp(1, 100_000);
+    let run = |reps: usize, tiled: bool| {
+        let mut acts: Vec<Vec<f32>> = layers.iter().map(|w| vec![0.0; per_thread * w]).collect();
+        acts[0].copy_from_slice(&input);
+        for _ in 0..reps {
+            for (l, layer) in dense.iter().enumerate() {
+                let (done, rest) = acts.split_at_mut(l + 1);
+                if !(tiled && dense_product(per_thread, layer, &done[l], &mut rest[0])) {
+                    let (k, n) = (layer.inputs, layer.outputs);
+                    matmul(per_thread, k, n, &done[l], &layer.weights, &mut rest[0]);
+                }
+            }
+        }
+        acts.last().map_or(0.0, |a| a[0])
+    };
+    let mut best = 0.0f64;
+    for tiled in [false, true] {
+        run(reps, tiled); // warm-up
+        let mut rates = Vec::new();
+        for _ in 0..15 {
+            let t = Instant::now();
+            if threads == 1 {
+                std::hint::black_box(run(reps, tiled));
+            } else {
+                std::thread::scope(|s| {
+                    let handles: Vec<_> =
+                        (0..threads).map(|_| s.spawn(|| run(reps, tiled))).collect();
+                    for h in handles {
+                        std::hint::black_box(h.join().ok());
+                    }
+                });
+            }
+            rates.push(flops * reps as f64 / t.elapsed().as_secs_f64() / 1e9);
+        }
+        rates.sort_by(f64::total_cmp);
+        best = best.max(quantile(&rates, 0.5));
+    }
+    best
+}
+
+/// Times one planner: `warmup` plans, then `plans` timed ones from the same state.
+fn time_planner(
+    task: &Task,
+    cfg: &PlannerConfig,
+    opts: &BenchOptions,
+) -> Result<Vec<f64>, BenchError> {
+    let mut p = planner::build(cfg, &task.lo, &task.hi, 7)?;
+    p.reset();
+    for _ in 0..opts.warmup {
+        std::hint::black_box(p.plan(&task.model, &task.cost, &task.x0)?);
+    }
+    let mut times = Vec::with_capacity(opts.plans);
+    for _ in 0..opts.plans {
+        let t = Instant::now();
+        let plan = p.plan(&task.model, &task.cost, &task.x0)?;
+        times.push(t.elapsed().as_secs_f64() * 1e3);
+        std::hint::black_box(plan);
+    }
+    times.sort_by(f64::total_cmp);
+    Ok(times)
+}
+
+/// Runs the benchmark.
+pub fn run(opts: &BenchOptions) -> Result<BenchReport, BenchError> {
+    if opts.plans == 0 {
+        return Err(BenchError::NoPlans);
+    }
+    let threads = opts.threads.max(1);
+    let mut roofline = Vec::new();
+    let mut planners = Vec::new();
+    for task in tasks()? {
+        let mut best = (0, 0.0);
+        let mut row_counts = Vec::new();
+        for (cfg, _) in &task.planners {
+            if let PlannerConfig::RandomShooting { samples, .. } = cfg {
+                row_counts.push(*samples);
+                row_counts.push(samples.div_ceil(8).max(1));
+            }
+        }
+        for rows in row_counts {
+            let rate = product_rate(&task.layers, rows, threads);
+            if rate > best.1 {
+                best = (rows, rate);
+            }
+        }
+        let roof = best.1;
+        roofline.push(Roofline {
+            task: task.name,
+            layers: task.layers.clone(),
+            rows: best.0,
+            gflops: roof,
+        });
+        for (cfg, thesis_ms) in &task.planners {
+            let name = format!("{}/{}", task.name, cfg.kind_name());
+            if opts
+                .only
+                .as_ref()
+                .is_some_and(|o| !name.contains(o.as_str()))
+            {
+                continue;
+            }
+            let mut cfg = cfg.clone();
+            cfg.set_threads(threads);
+            let times = time_planner(&task, &cfg, opts)?;
+            let median = quantile(&times, 0.5);
+            let mean = times.iter().sum::<f64>() / times.len() as f64;
+            let flops = flops_per_plan(&cfg, &task.layers);
+            let gflops = flops / (median * 1e-3) / 1e9;
+            planners.push(PlannerTiming {
+                task: task.name,
+                planner: cfg.kind_name(),
+                setting: setting(&cfg),
+                median_ms: median,
+                p90_ms: quantile(&times, 0.9),
+                mean_ms: mean,
+                plans_per_second: 1e3 / mean,
+                flops_per_plan: flops,
+                gflops,
+                roofline_fraction: if roof > 0.0 { gflops / roof } else { 0.0 },
+                thesis_ms: *thesis_ms,
+            });
+        }
+    }
+    Ok(BenchReport {
+        threads,
+        plans: opts.plans,
+        warmup: opts.warmup,
+        roofline,
+        planners,
+    })
+}
+
+/// The report as a table.
+pub fn format_table(r: &BenchReport) -> String {
+    let mut out = format!(
+        "mbmpc bench: {} thread(s), {} timed plans per planner after {} warm-up plans\n",
+        r.threads, r.plans, r.warmup
+    );
+    for roof in &r.roofline {
+        let shape: Vec<String> = roof.layers.iter().map(|w| w.to_string()).collect();
+        out += &format!(
+            "roofline {:<9}: f32 matrix product {} x {} rows: {:.1} GFLOP/s\n",
+            roof.task,
+            shape.join("->"),
+            roof.rows,
+            roof.gflops
+        );
+    }
+    out += &format!(
+        "{:<9} {:<15} {:<18} {:>9} {:>8} {:>9} {:>10} {:>8} {:>8} {:>9}\n",
+        "task",
+        "planner",
+        "setting",
+        "median_ms",
+        "p90_ms",
+        "plans/s",
+        "MFLOP/plan",
+        "GFLOP/s",
+        "roofline",
+        "thesis_ms"
+    );
+    for p in &r.planners {
+        out += &format!(
+            "{:<9} {:<15} {:<18} {:>9.3} {:>8.3} {:>9.0} {:>10.3} {:>8.1} {:>7.0}% {:>9}\n",
+            p.task,
+            p.planner,
+            p.setting,
+            p.median_ms,
+            p.p90_ms,
+            p.plans_per_second,
+            p.flops_per_plan / 1e6,
+            p.gflops,
+            100.0 * p.roofline_fraction,
+            p.thesis_ms.map_or("-".to_string(), |t| format!("{t:.1}"))
+        );
+    }
+    out
+}
+
+/// `mbmpc bench`: runs and prints the table, or one JSON object with `json`.
+pub fn main(opts: &BenchOptions, json: bool) -> anyhow::Result<()> {
+    let report = run(opts)?;
+    if json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        print!("{}", format_table(&report));
+    }
+    Ok(())
+}

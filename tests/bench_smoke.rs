@@ -1,0 +1,86 @@
+//! `mbmpc bench`: the report has every planner of both tasks with finite, positive
+//! timings and the FLOP counts the shapes imply; `--json` prints one JSON object.
+
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use mbmpc::bench::{run, BenchOptions};
+
+#[test]
+fn report_covers_every_planner_with_exact_flops() {
+    let opts = BenchOptions {
+        threads: 2,
+        plans: 3,
+        warmup: 1,
+        only: None,
+    };
+    let r = run(&opts).expect("bench");
+    assert_eq!(r.planners.len(), 6);
+    assert_eq!(r.roofline.len(), 2);
+    assert!(r
+        .roofline
+        .iter()
+        .all(|x| x.gflops.is_finite() && x.gflops > 0.0));
+    for p in &r.planners {
+        assert!(p.median_ms > 0.0 && p.p90_ms >= p.median_ms, "{p:?}");
+        assert!(p.gflops.is_finite() && p.roofline_fraction > 0.0, "{p:?}");
+    }
+    let flops = |task: &str, planner: &str| {
+        r.planners
+            .iter()
+            .find(|p| p.task == task && p.planner == planner)
+            .map(|p| p.flops_per_plan)
+    };
+    // 2 · (39·64 + 64·32) = 9088 FLOPs per row.
+    assert_eq!(
+        flops("insertion", "random_shooting"),
+        Some(9088.0 * 2000.0 * 10.0)
+    );
+    assert_eq!(
+        flops("insertion", "cem"),
+        Some(9088.0 * (4.0 * 200.0 + 1.0) * 10.0)
+    );
+    assert_eq!(flops("insertion", "gradient"), Some(9088.0 * 19.0 * 10.0));
+    // 2 · (5·32 + 32·4) = 576.
+    assert_eq!(
+        flops("cartpole", "random_shooting"),
+        Some(576.0 * 20.0 * 8.0)
+    );
+    let table = mbmpc::bench::format_table(&r);
+    assert!(table.contains("random_shooting") && table.contains("roofline"));
+}
+
+#[test]
+fn json_flag_prints_one_object() {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_mbmpc"))
+        .args(["bench", "--json", "--plans", "2"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("spawn mbmpc bench");
+    let deadline = Instant::now() + Duration::from_secs(120);
+    loop {
+        match child.try_wait().expect("wait") {
+            Some(_) => break,
+            None if Instant::now() > deadline => {
+                let _ = child.kill();
+                let _ = child.wait();
+                panic!("mbmpc bench did not finish in 120 s");
+            }
+            None => std::thread::sleep(Duration::from_millis(50)),
+        }
+    }
+    let out = child.wait_with_output().expect("output");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("one JSON object");
+    assert_eq!(v["threads"], 1);
+    assert_eq!(v["plans"], 2);
+    assert_eq!(v["planners"].as_array().map(Vec::len), Some(6));
+    assert!(v["planners"][0]["median_ms"]
+        .as_f64()
+        .is_some_and(|t| t > 0.0));
+}

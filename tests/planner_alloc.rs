@@ -1,0 +1,88 @@
+//! After the first call, `plan()` allocates nothing but the returned action (one vector
+//! of m floats): every buffer is the planner's and reused. Counted with a global
+//! allocator; this file holds one test so that no other test allocates meanwhile.
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use mbmpc::cost::{Cost, CostConfig};
+use mbmpc::model::{DynamicsModel, Mlp, Normalizer, WeightInit};
+use mbmpc::planner::{build, PerDim, PlannerConfig};
+use rand::SeedableRng;
+use rand_pcg::Pcg64Mcg;
+
+struct Counting;
+
+static ALLOCS: AtomicUsize = AtomicUsize::new(0);
+
+// SAFETY: forwards to the system allocator; only counts.
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        ALLOCS.fetch_add(1, Ordering::Relaxed);
+        System.alloc(layout)
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        System.dealloc(ptr, layout)
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        ALLOCS.fetch_add(1, Ordering::Relaxed);
+        System.realloc(ptr, layout, new_size)
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+#[test]
+fn plan_allocates_only_its_result() {
+    let mut rng = Pcg64Mcg::seed_from_u64(1);
+    let mlp = Mlp::init(&[39, 64, 32], WeightInit::GlorotUniform, &mut rng);
+    let out = Normalizer {
+        mean: vec![0.0; 32],
+        std: vec![0.01; 32],
+    };
+    let model = DynamicsModel::new(32, 7, Normalizer::identity(39), out, mlp).expect("model");
+    let cfg: CostConfig = toml::from_str(
+        "[[terms]]\nkind = \"state_quadratic\"\nindices = [0, 1]\n\
+         [[terms]]\nkind = \"action_quadratic\"\nweight = 0.001\n\
+         [[terms]]\nkind = \"log_distance\"\nindices = [2, 3]\ntarget = [0.0, 0.1]\n",
+    )
+    .expect("parse");
+    let cost = Cost::new(&cfg, 32, 7).expect("cost");
+    let cfgs = [
+        PlannerConfig::RandomShooting {
+            horizon: 10,
+            samples: 2000,
+            range: None,
+            threads: 1,
+        },
+        PlannerConfig::Cem {
+            horizon: 10,
+            samples: 200,
+            elites: 10,
+            iterations: 4,
+            init_mean: PerDim::Scalar(0.0),
+            init_var: PerDim::Scalar(1.0),
+            alpha: 0.0,
+            threads: 1,
+        },
+        PlannerConfig::Gradient {
+            horizon: 10,
+            steps: 9,
+            learning_rate: 0.5,
+            threads: 1,
+        },
+    ];
+    let x0 = vec![0.1f32; 32];
+    for cfg in &cfgs {
+        let mut p = build(cfg, &[-1.0; 7], &[1.0; 7], 0).expect("build");
+        p.plan(&model, &cost, &x0).expect("first plan");
+        for _ in 0..3 {
+            let before = ALLOCS.load(Ordering::Relaxed);
+            let plan = p.plan(&model, &cost, &x0).expect("plan");
+            let n = ALLOCS.load(Ordering::Relaxed) - before;
+            assert!(plan.action.len() == 7);
+            assert!(n <= 1, "{}: {n} allocations in one plan", cfg.kind_name());
+        }
+    }
+}
