@@ -8,11 +8,7 @@ use clap::{Parser, Subcommand};
 use crate::config;
 
 #[derive(Parser, Debug)]
-#[command(
-    name = "mbmpc",
-    version,
-    about = "Model-based RL with MPC over a learned dynamics model, as LCM processes around a MuJoCo plant"
-)]
+#[command(name = "mbmpc", version, about = "Model-based RL with MPC over a learned dynamics model, as LCM processes around a MuJoCo plant")]
 pub struct Cli {
     #[command(subcommand)]
     pub command: Cmd,
@@ -99,11 +95,7 @@ pub fn main_result(cli: Cli) -> Result<()> {
             crate::proc::install_signal_handlers();
             crate::control::run(&config::load(&c, &sets)?.config)
         }
-        Cmd::Log {
-            config: c,
-            out,
-            sets,
-        } => {
+        Cmd::Log { config: c, out, sets } => {
             crate::proc::install_signal_handlers();
             crate::logger::run(&config::load(&c, &sets)?.config, &out)
         }
@@ -114,13 +106,7 @@ pub fn main_result(cli: Cli) -> Result<()> {
             iteration,
             no_publish,
             sets,
-        } => crate::train_cmd::run(
-            &config::load(&c, &sets)?.config,
-            &data,
-            &out,
-            iteration,
-            !no_publish,
-        ),
+        } => crate::train_cmd::run(&config::load(&c, &sets)?.config, &data, &out, iteration, !no_publish),
         Cmd::Run {
             config: c,
             out,
@@ -130,22 +116,11 @@ pub fn main_result(cli: Cli) -> Result<()> {
             let opts = crate::run::RunOptions { out, sets, quiet };
             crate::run::run(&c, &opts).map(|_| ())
         }
-        Cmd::Bench {
-            json,
-            threads,
-            plans,
-        } => {
-            let opts = crate::bench::BenchOptions {
-                threads,
-                plans,
-                ..Default::default()
-            };
+        Cmd::Bench { json, threads, plans } => {
+            let opts = crate::bench::BenchOptions { threads, plans, ..Default::default() };
             crate::bench::main(&opts, json)
         }
-        Cmd::Targets {
-            config: c,
-            keyframe,
-        } => {
+        Cmd::Targets { config: c, keyframe } => {
             let cfg = config::load(&c, &[])?.config;
             let (q, p) = crate::sim::plant::measure_targets(&cfg.plant, &keyframe)?;
             println!("q_r = {q:?}");

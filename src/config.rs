@@ -273,13 +273,11 @@ pub fn load(path: &Path, overrides: &[String]) -> Result<Loaded, ConfigError> {
         .unwrap_or_else(|| PathBuf::from("."));
     let base = std::fs::canonicalize(&base).unwrap_or(base);
     config.plant.model = resolve_path(&base, &config.plant.model);
-    config
-        .validate()
-        .map_err(|(key, why)| ConfigError::Invalid {
-            path: path.to_path_buf(),
-            key,
-            why,
-        })?;
+    config.validate().map_err(|(key, why)| ConfigError::Invalid {
+        path: path.to_path_buf(),
+        key,
+        why,
+    })?;
     Ok(Loaded {
         config,
         path: path.to_path_buf(),
@@ -375,16 +373,12 @@ impl Config {
             return Err(("plant.actuators".into(), "at least one actuator".into()));
         }
         self.task.validate(n, m)?;
-        crate::cost::Cost::new(&self.cost, n, m)
-            .map_err(|e| ("cost".to_string(), e.to_string()))?;
+        crate::cost::Cost::new(&self.cost, n, m).map_err(|e| ("cost".to_string(), e.to_string()))?;
         if !(0.0..=1.0).contains(&self.experiment.epsilon) {
             return Err(("experiment.epsilon".into(), "must be in [0, 1]".into()));
         }
         if !(0.0..=1.0).contains(&self.experiment.explore_range) {
-            return Err((
-                "experiment.explore_range".into(),
-                "must be in [0, 1]".into(),
-            ));
+            return Err(("experiment.explore_range".into(), "must be in [0, 1]".into()));
         }
         if self.initial.policy == PolicyKind::Mpc {
             return Err((
@@ -393,20 +387,13 @@ impl Config {
             ));
         }
         if self.initial.policy == PolicyKind::Pd && self.task.pd.is_none() {
-            return Err((
-                "task.pd".into(),
-                "initial.policy = \"pd\" needs [task.pd]".into(),
-            ));
+            return Err(("task.pd".into(), "initial.policy = \"pd\" needs [task.pd]".into()));
         }
         if self.initial.steps == 0 || self.task.steps == 0 {
-            return Err((
-                "task.steps".into(),
-                "episodes need at least one step".into(),
-            ));
+            return Err(("task.steps".into(), "episodes need at least one step".into()));
         }
         if let Some(url) = &self.lcm.url {
-            crate::lcm::transport::validate_url(url)
-                .map_err(|e| ("lcm.url".to_string(), e.to_string()))?;
+            crate::lcm::transport::validate_url(url).map_err(|e| ("lcm.url".to_string(), e.to_string()))?;
         }
         Ok(())
     }

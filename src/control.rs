@@ -76,10 +76,8 @@ pub fn run(config: &Config) -> Result<()> {
             while let Some(ctl) = episodes.pop() {
                 match ctl.action {
                     episode_control_t::ACTION_RESET => {
-                        let policy =
-                            PolicyKind::from_code(ctl.policy).unwrap_or(PolicyKind::Random);
-                        pending_episodes
-                            .insert((ctl.iteration, ctl.episode), (policy, ctl.seed as u64));
+                        let policy = PolicyKind::from_code(ctl.policy).unwrap_or(PolicyKind::Random);
+                        pending_episodes.insert((ctl.iteration, ctl.episode), (policy, ctl.seed as u64));
                     }
                     episode_control_t::ACTION_SHUTDOWN => return Ok(()),
                     _ => {}
@@ -96,10 +94,7 @@ pub fn run(config: &Config) -> Result<()> {
                         reply.status = model_update_t::STATUS_ACCEPTED;
                     }
                     Err(why) => {
-                        eprintln!(
-                            "control: rejected model {}: {why}; keeping the previous one",
-                            update.model_path
-                        );
+                        eprintln!("control: rejected model {}: {why}; keeping the previous one", update.model_path);
                         reply.status = model_update_t::STATUS_REJECTED;
                         reply.message = why;
                     }

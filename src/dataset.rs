@@ -101,10 +101,7 @@ impl DatasetWriter {
         Ok(w)
     }
 
-    fn write_record<'a>(
-        &mut self,
-        fields: impl Iterator<Item = &'a str>,
-    ) -> Result<(), DatasetError> {
+    fn write_record<'a>(&mut self, fields: impl Iterator<Item = &'a str>) -> Result<(), DatasetError> {
         let mut line = String::new();
         for (i, f) in fields.enumerate() {
             if i > 0 {
@@ -113,12 +110,10 @@ impl DatasetWriter {
             line.push_str(f);
         }
         line.push('\n');
-        self.file
-            .write_all(line.as_bytes())
-            .map_err(|source| DatasetError::Io {
-                path: self.path.clone(),
-                source,
-            })
+        self.file.write_all(line.as_bytes()).map_err(|source| DatasetError::Io {
+            path: self.path.clone(),
+            source,
+        })
     }
 
     /// Appends one row (buffered; see `sync`).
@@ -163,11 +158,7 @@ pub fn format_f64(v: f64) -> String {
 }
 
 /// Reads every row of a data set.
-pub fn read_rows(
-    path: &Path,
-    state_dim: usize,
-    action_dim: usize,
-) -> Result<Vec<Row>, DatasetError> {
+pub fn read_rows(path: &Path, state_dim: usize, action_dim: usize) -> Result<Vec<Row>, DatasetError> {
     let csv_err = |source| DatasetError::Csv {
         path: path.to_path_buf(),
         source,
@@ -222,12 +213,7 @@ pub fn read_rows(
 pub fn to_transitions(rows: &[Row], state_dim: usize, action_dim: usize) -> Transitions {
     let mut t = Transitions::new(state_dim, action_dim);
     for r in rows {
-        if r.x
-            .iter()
-            .chain(&r.u)
-            .chain(&r.x_next)
-            .all(|v| v.is_finite())
-        {
+        if r.x.iter().chain(&r.u).chain(&r.x_next).all(|v| v.is_finite()) {
             let x: Vec<f32> = r.x.iter().map(|&v| v as f32).collect();
             let u: Vec<f32> = r.u.iter().map(|&v| v as f32).collect();
             let xn: Vec<f32> = r.x_next.iter().map(|&v| v as f32).collect();

@@ -9,12 +9,7 @@ use crate::model::{DynamicsModel, Workspace};
 /// episode with k + horizon steps after it, the model is rolled out with the logged
 /// actions and compared with the logged state `horizon` steps later. NaN where there
 /// is nothing to compare.
-pub fn prediction_errors(
-    model: &DynamicsModel,
-    rows: &[Row],
-    iteration: i32,
-    horizon: usize,
-) -> (f64, f64) {
+pub fn prediction_errors(model: &DynamicsModel, rows: &[Row], iteration: i32, horizon: usize) -> (f64, f64) {
     let n = model.state_dim();
     let mut ws = Workspace::new();
     let mut next = vec![0f32; n];
@@ -26,13 +21,7 @@ pub fn prediction_errors(
         out.extend_from_slice(&next);
         true
     };
-    let sq = |a: &[f32], b: &[f64]| -> f64 {
-        a.iter()
-            .zip(b)
-            .map(|(&p, &t)| (p as f64 - t).powi(2))
-            .sum::<f64>()
-            / b.len().max(1) as f64
-    };
+    let sq = |a: &[f32], b: &[f64]| -> f64 { a.iter().zip(b).map(|(&p, &t)| (p as f64 - t).powi(2)).sum::<f64>() / b.len().max(1) as f64 };
     let ep_rows: Vec<&Row> = rows.iter().filter(|r| r.iteration == iteration).collect();
     let (mut e1, mut c1) = (0.0, 0usize);
     let mut out = Vec::with_capacity(n);

@@ -65,8 +65,7 @@ pub struct Logger {
 
 impl Logger {
     pub fn open(config: &Config, out_dir: &Path) -> Result<Logger> {
-        std::fs::create_dir_all(out_dir)
-            .with_context(|| format!("creating {}", out_dir.display()))?;
+        std::fs::create_dir_all(out_dir).with_context(|| format!("creating {}", out_dir.display()))?;
         let header = dataset::header(&config.state_names(), &config.action_names());
         let writer = DatasetWriter::open(&out_dir.join("dataset.csv"), &header)?;
         Ok(Logger {
@@ -80,8 +79,7 @@ impl Logger {
 
     pub fn on_episode(&mut self, ctl: &episode_control_t) {
         if ctl.action == episode_control_t::ACTION_RESET {
-            self.steps_of
-                .insert((ctl.iteration, ctl.episode), ctl.steps as i64);
+            self.steps_of.insert((ctl.iteration, ctl.episode), ctl.steps as i64);
             if self.steps_of.len() > 1000 {
                 let first = self.steps_of.keys().next().copied();
                 if let Some(k) = first {
@@ -201,8 +199,7 @@ impl Logger {
             success,
             compute_ms_mean: mean,
             compute_ms_max: max,
-            faults: last.map_or(0, |s| s.faults)
-                + i32::from(last.is_some_and(|s| s.status == robot_state_t::STATUS_FAULT)),
+            faults: last.map_or(0, |s| s.faults) + i32::from(last.is_some_and(|s| s.status == robot_state_t::STATUS_FAULT)),
             deadline_misses: last.map_or(0, |s| s.deadline_misses),
             gaps: ep.gaps,
             duplicates: ep.duplicates,

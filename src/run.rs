@@ -47,9 +47,7 @@ pub struct ChildGuard {
 impl ChildGuard {
     /// Whether the child has exited, with its status.
     pub fn exited(&mut self) -> Option<std::process::ExitStatus> {
-        self.child
-            .as_mut()
-            .and_then(|c| c.try_wait().ok().flatten())
+        self.child.as_mut().and_then(|c| c.try_wait().ok().flatten())
     }
 
     /// Waits up to `timeout` for the child to exit on its own.
@@ -214,12 +212,7 @@ impl Session {
         while let Some(s) = self.statuses.pop() {
             if s.state == process_status_t::STATE_ERROR {
                 let log = self.dir.join("logs").join(format!("{}.log", s.process));
-                bail!(
-                    "{} stopped: {} (log {})",
-                    s.process,
-                    s.message,
-                    log.display()
-                );
+                bail!("{} stopped: {} (log {})", s.process, s.message, log.display());
             }
             self.last_seen.insert(s.process.clone(), Instant::now());
         }
@@ -276,13 +269,7 @@ impl Session {
     }
 
     /// Runs one episode and returns the logger's report.
-    fn episode(
-        &mut self,
-        iteration: i32,
-        episode: i32,
-        policy: PolicyKind,
-        steps: usize,
-    ) -> Result<episode_report_t> {
+    fn episode(&mut self, iteration: i32, episode: i32, policy: PolicyKind, steps: usize) -> Result<episode_report_t> {
         let ch = self.config.lcm.channels();
         let msg = episode_control_t {
             utime: proc::now_us(),
@@ -335,10 +322,7 @@ impl Session {
 
     /// Trains the iteration's model in a child and waits until the controller loaded it.
     fn train(&mut self, iteration: i32) -> Result<(f64, f64, i64, f64)> {
-        let model = self
-            .dir
-            .join("models")
-            .join(format!("model-{iteration:03}.json"));
+        let model = self.dir.join("models").join(format!("model-{iteration:03}.json"));
         let cfg = self.dir.join("config.toml");
         let args = vec![
             "train".to_string(),
@@ -367,11 +351,7 @@ impl Session {
                 break;
             }
             if started.elapsed() > timeout {
-                bail!(
-                    "train did not finish within {} s (log {})",
-                    timeout.as_secs(),
-                    child.log.display()
-                );
+                bail!("train did not finish within {} s (log {})", timeout.as_secs(), child.log.display());
             }
         }
         let seconds = started.elapsed().as_secs_f64();
@@ -389,11 +369,7 @@ impl Session {
                 return Ok((s.train_loss, s.val_loss, s.samples, seconds));
             }
             if Instant::now() > deadline {
-                bail!(
-                    "the controller did not confirm model {} within 60 s (log {})",
-                    want.display(),
-                    self.dir.join("logs/control.log").display()
-                );
+                bail!("the controller did not confirm model {} within 60 s (log {})", want.display(), self.dir.join("logs/control.log").display());
             }
         }
     }
@@ -410,20 +386,13 @@ pub fn run(config_path: &Path, opts: &RunOptions) -> Result<RunSummary> {
         .or_else(|| std::env::var("LCM_DEFAULT_URL").ok())
         .unwrap_or_else(|| crate::lcm::transport::DEFAULT_URL.to_string());
     cfg.lcm.url = Some(url.clone());
-    cfg.validate()
-        .map_err(|(k, w)| anyhow!("config {}: key `{k}`: {w}", config_path.display()))?;
+    cfg.validate().map_err(|(k, w)| anyhow!("config {}: key `{k}`: {w}", config_path.display()))?;
     let dir = opts.out.clone().unwrap_or_else(|| {
         let kind = cfg.planner.kind_name();
-        PathBuf::from("runs").join(format!(
-            "{}-{}-seed{}",
-            cfg.task.name, kind, cfg.experiment.seed
-        ))
+        PathBuf::from("runs").join(format!("{}-{}-seed{}", cfg.task.name, kind, cfg.experiment.seed))
     });
     if dir.join("iterations.csv").exists() || dir.join("dataset.csv").exists() {
-        bail!(
-            "{} already holds a run: choose another --out or remove it",
-            dir.display()
-        );
+        bail!("{} already holds a run: choose another --out or remove it", dir.display());
     }
     std::fs::create_dir_all(dir.join("models"))?;
     std::fs::create_dir_all(dir.join("logs"))?;
@@ -446,12 +415,7 @@ pub fn run(config_path: &Path, opts: &RunOptions) -> Result<RunSummary> {
             args.push("--out".into());
             args.push(dir.display().to_string());
         }
-        children.push(spawn_role(
-            role,
-            &args,
-            &dir.join("logs").join(format!("{role}.log")),
-            &url,
-        )?);
+        children.push(spawn_role(role, &args, &dir.join("logs").join(format!("{role}.log")), &url)?);
     }
     let mut s = Session {
         lcm,
@@ -505,17 +469,7 @@ fn run_loop(s: &mut Session, opts: &RunOptions) -> Result<(usize, Vec<IterationS
             initial_successes,
             started.elapsed().as_secs_f64()
         );
-        println!(
-            "{:>4} {:>9} {:>11} {:>11} {:>17} {:>11} {:>11} {:>8}",
-            "iter",
-            "successes",
-            "state_cost",
-            "input_cost",
-            "compute_ms(mean±σ)",
-            "pred_err",
-            "val_loss",
-            "rows"
-        );
+        println!("{:>4} {:>9} {:>11} {:>11} {:>17} {:>11} {:>11} {:>8}", "iter", "successes", "state_cost", "input_cost", "compute_ms(mean±σ)", "pred_err", "val_loss", "rows");
     }
     let mut out = Vec::new();
     let n = cfg.state_dim();
@@ -554,11 +508,7 @@ fn run_loop(s: &mut Session, opts: &RunOptions) -> Result<(usize, Vec<IterationS
         let (e1, eh) = crate::evaluate::prediction_errors(&model, &rows, it, cfg.planner.horizon());
         sum.prediction_error = e1;
         sum.prediction_error_horizon = eh;
-        append_line(
-            &s.dir.join("iterations.csv"),
-            ITERATIONS_HEADER,
-            &sum.csv_line(),
-        )?;
+        append_line(&s.dir.join("iterations.csv"), ITERATIONS_HEADER, &sum.csv_line())?;
         if !opts.quiet {
             println!(
                 "{:>4} {:>6}/{:<2} {:>11.3e} {:>11.3e} {:>9.3}±{:<7.3} {:>11.3e} {:>11.3e} {:>8}",
@@ -577,11 +527,7 @@ fn run_loop(s: &mut Session, opts: &RunOptions) -> Result<(usize, Vec<IterationS
         out.push(sum);
     }
     if !opts.quiet {
-        println!(
-            "run finished in {:.1} s: {}",
-            started.elapsed().as_secs_f64(),
-            s.dir.display()
-        );
+        println!("run finished in {:.1} s: {}", started.elapsed().as_secs_f64(), s.dir.display());
     }
     Ok((initial_successes, out))
 }

@@ -46,9 +46,6 @@ mod tests {
         assert_ne!(a, episode_seed(1, 2, 0));
         assert_ne!(a, episode_seed(2, 1, 0));
         assert_eq!(a, episode_seed(1, 1, 0));
-        assert_ne!(
-            stream_seed(a, Stream::Control),
-            stream_seed(a, Stream::Planner)
-        );
+        assert_ne!(stream_seed(a, Stream::Control), stream_seed(a, Stream::Planner));
     }
 }

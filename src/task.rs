@@ -142,10 +142,9 @@ impl TaskConfig {
 
     /// True when `x` violates a termination limit.
     pub fn terminated(&self, x: &[f64]) -> bool {
-        self.terminate.iter().any(|l| {
-            x.get(l.index)
-                .is_none_or(|v| !v.is_finite() || v.abs() > l.max_abs)
-        })
+        self.terminate
+            .iter()
+            .any(|l| x.get(l.index).is_none_or(|v| !v.is_finite() || v.abs() > l.max_abs))
     }
 
     /// Evaluation state cost of one state.

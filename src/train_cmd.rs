@@ -13,20 +13,12 @@ use crate::seeds::{episode_seed, stream_seed, Stream};
 
 /// The training seed of an iteration.
 pub fn train_seed(config: &Config, iteration: i32) -> u64 {
-    stream_seed(
-        episode_seed(config.experiment.seed, iteration, -1),
-        Stream::Train,
-    )
+    stream_seed(episode_seed(config.experiment.seed, iteration, -1), Stream::Train)
 }
 
 /// Trains on `data` (windowed to the config's most recent iterations), writes `out`.
 /// Returns the report and the file's sha256.
-pub fn train_to_file(
-    config: &Config,
-    data: &Path,
-    out: &Path,
-    iteration: i32,
-) -> Result<(TrainReport, String)> {
+pub fn train_to_file(config: &Config, data: &Path, out: &Path, iteration: i32) -> Result<(TrainReport, String)> {
     let n = config.state_dim();
     let m = config.action_dim();
     let rows = dataset::read_rows(data, n, m)?;
@@ -40,12 +32,7 @@ pub fn train_to_file(
     if let Some(dir) = out.parent() {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
-    let meta = crate::model::ModelMeta::new(
-        &report,
-        iteration,
-        train_seed(config, iteration),
-        &config.model,
-    );
+    let meta = crate::model::ModelMeta::new(&report, iteration, train_seed(config, iteration), &config.model);
     crate::model::file::save(out, &model, &meta)
         .with_context(|| format!("writing model {}", out.display()))?;
     let hash = crate::model::file::file_sha256(out)

@@ -57,9 +57,7 @@ pub fn run(config: &Config) -> Result<()> {
                 return Ok(());
             }
             let wait = match (&current, config.lcm.mode) {
-                (Some(ep), StepMode::Realtime) => {
-                    ep.next_tick.saturating_duration_since(Instant::now())
-                }
+                (Some(ep), StepMode::Realtime) => ep.next_tick.saturating_duration_since(Instant::now()),
                 _ => Duration::from_millis(20),
             };
             lcm.handle_timeout(wait.min(Duration::from_millis(20)))?;
@@ -84,26 +82,12 @@ pub fn run(config: &Config) -> Result<()> {
                             latest: None,
                             next_tick: now + period,
                         };
-                        publish(
-                            &lcm,
-                            &ch.state,
-                            config,
-                            &plant,
-                            &ep,
-                            robot_state_t::STATUS_RUNNING,
-                        )?;
+                        publish(&lcm, &ch.state, config, &plant, &ep, robot_state_t::STATUS_RUNNING)?;
                         current = Some(ep);
                     }
                     episode_control_t::ACTION_STOP => {
                         if let Some(ep) = current.take() {
-                            publish(
-                                &lcm,
-                                &ch.state,
-                                config,
-                                &plant,
-                                &ep,
-                                robot_state_t::STATUS_DONE,
-                            )?;
+                            publish(&lcm, &ch.state, config, &plant, &ep, robot_state_t::STATUS_DONE)?;
                         }
                     }
                     episode_control_t::ACTION_SHUTDOWN => return Ok(()),
@@ -123,10 +107,7 @@ pub fn run(config: &Config) -> Result<()> {
                 StepMode::Lockstep => {
                     let mut answer = None;
                     while let Some(cmd) = commands.pop() {
-                        if cmd.iteration == ep.iteration
-                            && cmd.episode == ep.episode
-                            && cmd.seq == ep.seq
-                        {
+                        if cmd.iteration == ep.iteration && cmd.episode == ep.episode && cmd.seq == ep.seq {
                             answer = Some(cmd);
                         } else {
                             stale_commands += 1;
@@ -145,33 +126,16 @@ pub fn run(config: &Config) -> Result<()> {
                             "sim: no command for iteration {} episode {} seq {} within {} ms; ending the episode as a fault",
                             ep.iteration, ep.episode, ep.seq, config.lcm.command_timeout_ms
                         );
-                        publish(
-                            &lcm,
-                            &ch.state,
-                            config,
-                            &plant,
-                            ep,
-                            robot_state_t::STATUS_FAULT,
-                        )?;
+                        publish(&lcm, &ch.state, config, &plant, ep, robot_state_t::STATUS_FAULT)?;
                         current = None;
                     } else if ep.sent.elapsed() > resend {
                         ep.sent = Instant::now();
-                        publish(
-                            &lcm,
-                            &ch.state,
-                            config,
-                            &plant,
-                            ep,
-                            robot_state_t::STATUS_RUNNING,
-                        )?;
+                        publish(&lcm, &ch.state, config, &plant, ep, robot_state_t::STATUS_RUNNING)?;
                     }
                 }
                 StepMode::Realtime => {
                     while let Some(cmd) = commands.pop() {
-                        if cmd.iteration == ep.iteration
-                            && cmd.episode == ep.episode
-                            && cmd.seq <= ep.seq
-                        {
+                        if cmd.iteration == ep.iteration && cmd.episode == ep.episode && cmd.seq <= ep.seq {
                             let newer = ep.latest.as_ref().is_none_or(|(l, _)| cmd.seq > l.seq);
                             if newer {
                                 ep.latest = Some((cmd, Instant::now()));
@@ -257,12 +221,7 @@ fn advance(plant: &mut Plant, ep: &mut Episode, u: &[f64], config: &Config) -> i
 }
 
 /// The state message of the plant's current state.
-pub fn state_message(
-    obs: &Observation,
-    ep_iteration: i32,
-    ep_episode: i32,
-    seq: i64,
-) -> robot_state_t {
+pub fn state_message(obs: &Observation, ep_iteration: i32, ep_episode: i32, seq: i64) -> robot_state_t {
     let nj = obs.q.len();
     let np = obs.points.len();
     robot_state_t {
