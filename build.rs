@@ -31,10 +31,7 @@ fn main() {
     println!("cargo:rustc-link-lib=lcm");
 
     // Message types.
-    for (dir, file) in [
-        ("lcmtypes", "lcmtypes.rs"),
-        ("tests/lcmtypes", "test_lcmtypes.rs"),
-    ] {
+    for (dir, file) in [("lcmtypes", "lcmtypes.rs"), ("tests/lcmtypes", "test_lcmtypes.rs")] {
         let src = root.join(dir);
         println!("cargo:rerun-if-changed={}", src.display());
         if let Err(e) = lcmgen::generate_dir(&src, &out.join(file)) {
