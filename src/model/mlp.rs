@@ -105,14 +105,23 @@ fn gemm(
     // Invariants of this module's callers; a failure is a bug, never data-dependent.
     assert!(k == 0 || (a.len() > last(m, k, rsa, csa) && b.len() > last(k, n, rsb, csb)));
     assert!(c.len() > last(m, n, rsc, 1));
-    if m <= SMALL_ROWS && k > 0 && (csb == 1 || rsb == 1) {
+    let mut a_buf = [0f32; 256];
+    if m <= SMALL_ROWS && k > 0 && (csb == 1 || rsb == 1) && (csa == 1 || k <= a_buf.len()) {
         for r in 0..m {
             let c_row = &mut c[r * rsc..r * rsc + n];
-            let a_at = |i: usize| a[r * rsa + i * csa];
-            if csb == 1 {
-                small::row_times_matrix(k, &a_at, b, rsb, beta, c_row);
+            // The row of a as a contiguous slice (copied when strided).
+            let a_row: &[f32] = if csa == 1 {
+                &a[r * rsa..r * rsa + k]
             } else {
-                small::row_times_transposed(k, &a_at, b, csb, beta, c_row);
+                for (i, v) in a_buf[..k].iter_mut().enumerate() {
+                    *v = a[r * rsa + i * csa];
+                }
+                &a_buf[..k]
+            };
+            if csb == 1 {
+                small::row_times_matrix(a_row, b, rsb, beta, c_row);
+            } else {
+                small::row_times_transposed(a_row, b, csb, beta, c_row);
             }
         }
         return;
@@ -369,44 +378,30 @@ mod tiles {
 /// them; on x86-64 with AVX2 and FMA (detected at run time, as `matrixmultiply` does) the
 /// same code is compiled a second time for those instructions.
 mod small {
-    /// `c = a · B + beta · c` for one row `a` (k values, read through `a_at`) and B
-    /// row-major with row stride `rsb` (each of the k rows of B contiguous).
-    pub(super) fn row_times_matrix(
-        k: usize,
-        a_at: &dyn Fn(usize) -> f32,
-        b: &[f32],
-        rsb: usize,
-        beta: f32,
-        c: &mut [f32],
-    ) {
+    /// `c = a · B + beta · c` for one row `a` (k values) and B row-major with row stride
+    /// `rsb` (each of the k rows of B contiguous).
+    pub(super) fn row_times_matrix(a: &[f32], b: &[f32], rsb: usize, beta: f32, c: &mut [f32]) {
         #[cfg(target_arch = "x86_64")]
         if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
         {
             // SAFETY: the CPU has the features the function is compiled for.
-            unsafe { axpy_rows_fma(k, a_at, b, rsb, beta, c) };
+            unsafe { axpy_rows_fma(a, b, rsb, beta, c) };
             return;
         }
-        axpy_rows::<false>(k, a_at, b, rsb, beta, c);
+        axpy_rows::<false>(a, b, rsb, beta, c);
     }
 
     /// `c[j] = Σ_i a_i · B[i, j] + beta · c[j]` where column j of B is contiguous at
     /// `b[j · csb..]` (B is the transpose of a row-major matrix).
-    pub(super) fn row_times_transposed(
-        k: usize,
-        a_at: &dyn Fn(usize) -> f32,
-        b: &[f32],
-        csb: usize,
-        beta: f32,
-        c: &mut [f32],
-    ) {
+    pub(super) fn row_times_transposed(a: &[f32], b: &[f32], csb: usize, beta: f32, c: &mut [f32]) {
         #[cfg(target_arch = "x86_64")]
         if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
         {
             // SAFETY: the CPU has the features the function is compiled for.
-            unsafe { dots_fma(k, a_at, b, csb, beta, c) };
+            unsafe { dots_fma(a, b, csb, beta, c) };
             return;
         }
-        dots::<false>(k, a_at, b, csb, beta, c);
+        dots::<false>(a, b, csb, beta, c);
     }
 
     #[inline(always)]
@@ -419,22 +414,14 @@ mod small {
     }
 
     #[inline(always)]
-    fn axpy_rows<const FMA: bool>(
-        k: usize,
-        a_at: &dyn Fn(usize) -> f32,
-        b: &[f32],
-        rsb: usize,
-        beta: f32,
-        c: &mut [f32],
-    ) {
+    fn axpy_rows<const FMA: bool>(a: &[f32], b: &[f32], rsb: usize, beta: f32, c: &mut [f32]) {
         let n = c.len();
         if beta == 0.0 {
             c.fill(0.0);
         } else if beta != 1.0 {
             c.iter_mut().for_each(|v| *v *= beta);
         }
-        for i in 0..k {
-            let av = a_at(i);
+        for (i, &av) in a.iter().enumerate() {
             let row = &b[i * rsb..i * rsb + n];
             for (cv, bv) in c.iter_mut().zip(row) {
                 *cv = madd::<FMA>(av, *bv, *cv);
@@ -443,45 +430,30 @@ mod small {
     }
 
     #[inline(always)]
-    fn dots<const FMA: bool>(
-        k: usize,
-        a_at: &dyn Fn(usize) -> f32,
-        b: &[f32],
-        csb: usize,
-        beta: f32,
-        c: &mut [f32],
-    ) {
+    fn dots<const FMA: bool>(a: &[f32], b: &[f32], csb: usize, beta: f32, c: &mut [f32]) {
         const LANES: usize = 16;
-        let mut a_buf = [0f32; 256];
-        let a_row: &[f32] = if k <= a_buf.len() {
-            for (i, v) in a_buf[..k].iter_mut().enumerate() {
-                *v = a_at(i);
-            }
-            &a_buf[..k]
-        } else {
-            &[]
-        };
+        let k = a.len();
         for (j, cv) in c.iter_mut().enumerate() {
             let col = &b[j * csb..j * csb + k];
             let mut acc = [0f32; LANES];
-            let mut sum;
-            if a_row.len() == k {
-                let mut ac = a_row.chunks_exact(LANES);
-                let mut bc = col.chunks_exact(LANES);
-                for (x, y) in (&mut ac).zip(&mut bc) {
-                    for l in 0..LANES {
-                        acc[l] = madd::<FMA>(x[l], y[l], acc[l]);
-                    }
+            let mut ac = a.chunks_exact(LANES);
+            let mut bc = col.chunks_exact(LANES);
+            for (x, y) in (&mut ac).zip(&mut bc) {
+                for l in 0..LANES {
+                    acc[l] = madd::<FMA>(x[l], y[l], acc[l]);
                 }
-                sum = acc.iter().sum::<f32>();
-                for (x, y) in ac.remainder().iter().zip(bc.remainder()) {
-                    sum = madd::<FMA>(*x, *y, sum);
+            }
+            // Pairwise, so that the reduction is a few vector adds.
+            let mut w = LANES;
+            while w > 1 {
+                w /= 2;
+                for l in 0..w {
+                    acc[l] += acc[l + w];
                 }
-            } else {
-                sum = 0.0;
-                for (i, y) in col.iter().enumerate() {
-                    sum = madd::<FMA>(a_at(i), *y, sum);
-                }
+            }
+            let mut sum = acc[0];
+            for (x, y) in ac.remainder().iter().zip(bc.remainder()) {
+                sum = madd::<FMA>(*x, *y, sum);
             }
             *cv = if beta == 0.0 { sum } else { sum + beta * *cv };
         }
@@ -489,28 +461,14 @@ mod small {
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn axpy_rows_fma(
-        k: usize,
-        a_at: &dyn Fn(usize) -> f32,
-        b: &[f32],
-        rsb: usize,
-        beta: f32,
-        c: &mut [f32],
-    ) {
-        axpy_rows::<true>(k, a_at, b, rsb, beta, c);
+    unsafe fn axpy_rows_fma(a: &[f32], b: &[f32], rsb: usize, beta: f32, c: &mut [f32]) {
+        axpy_rows::<true>(a, b, rsb, beta, c);
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn dots_fma(
-        k: usize,
-        a_at: &dyn Fn(usize) -> f32,
-        b: &[f32],
-        csb: usize,
-        beta: f32,
-        c: &mut [f32],
-    ) {
-        dots::<true>(k, a_at, b, csb, beta, c);
+    unsafe fn dots_fma(a: &[f32], b: &[f32], csb: usize, beta: f32, c: &mut [f32]) {
+        dots::<true>(a, b, csb, beta, c);
     }
 }
 
@@ -615,7 +573,7 @@ impl Mlp {
             let out = &mut rest[0];
             resize(out, n * layer.outputs);
             let relu = l + 1 < self.layers.len();
-            if n > SMALL_ROWS && tiles::dense_layer(n, layer, input, relu, out) {
+            if tiles::dense_layer(n, layer, input, relu, out) {
                 continue;
             }
             gemm(
