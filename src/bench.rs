@@ -74,8 +74,13 @@ pub struct Roofline {
     pub layers: Vec<usize>,
     /// Rows of the fastest product measured (the planner's population or one block of it).
     pub rows: usize,
-    /// f32 GFLOP/s of `rows × in` through every layer's product, no bias or activation.
+    /// f32 GFLOP/s of `rows × in` through every layer's product, no bias or activation:
+    /// the faster of the two kernels below.
     pub gflops: f64,
+    /// The same with `matrixmultiply::sgemm` (packs both operands per call).
+    pub sgemm_gflops: f64,
+    /// The same with the MLP's tiled kernel (0 where the widths have none).
+    pub tiled_gflops: f64,
 }
 
 /// One planner's timing.
@@ -99,8 +104,10 @@ pub struct PlannerTiming {
     pub flops_per_plan: f64,
     /// Achieved GFLOP/s at the median time.
     pub gflops: f64,
-    /// `gflops` as a fraction of the task's roofline.
+    /// `gflops` as a fraction of the task's roofline (the faster kernel).
     pub roofline_fraction: f64,
+    /// `gflops` as a fraction of `sgemm`'s rate on the same shapes.
+    pub sgemm_fraction: f64,
     /// The thesis' ms per control step for this planner, where it gives one.
     pub thesis_ms: Option<f64>,
 }
@@ -319,8 +326,9 @@ fn quantile(sorted: &[f64], q: f64) -> f64 {
 
 /// The rate of the pure products `rows × layers[0]` through every layer on `threads`
 /// threads, each with its own rows: the median over rounds of total FLOPs / wall time,
-/// for the faster of `sgemm` and the MLP's tiled kernel (zero bias, no activation).
-fn product_rate(layers: &[usize], rows: usize, threads: usize) -> f64 {
+/// for `sgemm` and for the MLP's tiled kernel (zero bias, no activation; 0 when the
+/// widths have no tiled kernel on this CPU).
+fn product_rate(layers: &[usize], rows: usize, threads: usize) -> (f64, f64) {
     let per_thread = rows.div_ceil(threads).max(1);
     let mut rng = Pcg64Mcg::seed_from_u64(2);
     let dense: Vec<Layer> = layers
@@ -352,8 +360,13 @@ fn product_rate(layers: &[usize], rows: usize, threads: usize) -> f64 {
         }
         acts.last().map_or(0.0, |a| a[0])
     };
-    let mut best = 0.0f64;
+    let mut probe = vec![0.0; per_thread * layers[1]];
+    let tiled_exists = dense_product(per_thread, &dense[0], &input, &mut probe);
+    let mut rate = [0.0f64; 2];
     for tiled in [false, true] {
+        if tiled && !tiled_exists {
+            continue;
+        }
         run(reps, tiled); // warm-up
         let mut rates = Vec::new();
         for _ in 0..15 {
@@ -372,9 +385,9 @@ fn product_rate(layers: &[usize], rows: usize, threads: usize) -> f64 {
             rates.push(flops * reps as f64 / t.elapsed().as_secs_f64() / 1e9);
         }
         rates.sort_by(f64::total_cmp);
-        best = best.max(quantile(&rates, 0.5));
+        rate[usize::from(tiled)] = quantile(&rates, 0.5);
     }
-    best
+    (rate[0], rate[1])
 }
 
 /// Times one planner: `warmup` plans, then `plans` timed ones from the same state.
@@ -408,7 +421,6 @@ pub fn run(opts: &BenchOptions) -> Result<BenchReport, BenchError> {
     let mut roofline = Vec::new();
     let mut planners = Vec::new();
     for task in tasks()? {
-        let mut best = (0, 0.0);
         let mut row_counts = Vec::new();
         for (cfg, _) in &task.planners {
             if let PlannerConfig::RandomShooting { samples, .. } = cfg {
@@ -416,19 +428,26 @@ pub fn run(opts: &BenchOptions) -> Result<BenchReport, BenchError> {
                 row_counts.push(samples.div_ceil(8).max(1));
             }
         }
-        for rows in row_counts {
-            let rate = product_rate(&task.layers, rows, threads);
-            if rate > best.1 {
-                best = (rows, rate);
-            }
-        }
-        let roof = best.1;
-        roofline.push(Roofline {
+        // The fastest row count, for each kernel.
+        let mut best = Roofline {
             task: task.name,
             layers: task.layers.clone(),
-            rows: best.0,
-            gflops: roof,
-        });
+            rows: 0,
+            gflops: 0.0,
+            sgemm_gflops: 0.0,
+            tiled_gflops: 0.0,
+        };
+        for rows in row_counts {
+            let (sgemm, tiled) = product_rate(&task.layers, rows, threads);
+            best.sgemm_gflops = best.sgemm_gflops.max(sgemm);
+            best.tiled_gflops = best.tiled_gflops.max(tiled);
+            if sgemm.max(tiled) > best.gflops {
+                best.gflops = sgemm.max(tiled);
+                best.rows = rows;
+            }
+        }
+        let (roof, sgemm_roof) = (best.gflops, best.sgemm_gflops);
+        roofline.push(best);
         for (cfg, thesis_ms) in &task.planners {
             let name = format!("{}/{}", task.name, cfg.kind_name());
             if opts
@@ -456,6 +475,11 @@ pub fn run(opts: &BenchOptions) -> Result<BenchReport, BenchError> {
                 flops_per_plan: flops,
                 gflops,
                 roofline_fraction: if roof > 0.0 { gflops / roof } else { 0.0 },
+                sgemm_fraction: if sgemm_roof > 0.0 {
+                    gflops / sgemm_roof
+                } else {
+                    0.0
+                },
                 thesis_ms: *thesis_ms,
             });
         }
@@ -478,15 +502,18 @@ pub fn format_table(r: &BenchReport) -> String {
     for roof in &r.roofline {
         let shape: Vec<String> = roof.layers.iter().map(|w| w.to_string()).collect();
         out += &format!(
-            "roofline {:<9}: f32 matrix product {} x {} rows: {:.1} GFLOP/s\n",
+            "roofline {:<9}: f32 products {} x {} rows: {:.1} GFLOP/s \
+             (sgemm {:.1}, tiled kernel {:.1})\n",
             roof.task,
             shape.join("->"),
             roof.rows,
-            roof.gflops
+            roof.gflops,
+            roof.sgemm_gflops,
+            roof.tiled_gflops
         );
     }
     out += &format!(
-        "{:<9} {:<15} {:<18} {:>9} {:>8} {:>9} {:>10} {:>8} {:>8} {:>9}\n",
+        "{:<9} {:<15} {:<18} {:>9} {:>8} {:>9} {:>10} {:>8} {:>8} {:>8} {:>9}\n",
         "task",
         "planner",
         "setting",
@@ -496,11 +523,12 @@ pub fn format_table(r: &BenchReport) -> String {
         "MFLOP/plan",
         "GFLOP/s",
         "roofline",
+        "of_sgemm",
         "thesis_ms"
     );
     for p in &r.planners {
         out += &format!(
-            "{:<9} {:<15} {:<18} {:>9.3} {:>8.3} {:>9.0} {:>10.3} {:>8.1} {:>7.0}% {:>9}\n",
+            "{:<9} {:<15} {:<18} {:>9.3} {:>8.3} {:>9.0} {:>10.3} {:>8.1} {:>7.0}% {:>7.0}% {:>9}\n",
             p.task,
             p.planner,
             p.setting,
@@ -510,6 +538,7 @@ pub fn format_table(r: &BenchReport) -> String {
             p.flops_per_plan / 1e6,
             p.gflops,
             100.0 * p.roofline_fraction,
+            100.0 * p.sgemm_fraction,
             p.thesis_ms.map_or("-".to_string(), |t| format!("{t:.1}"))
         );
     }
