@@ -267,7 +267,7 @@ mod tiles {
     }
 
     #[cfg(target_arch = "x86_64")]
-    mod x86 {
+    pub(super) mod x86 {
         use std::arch::x86_64::*;
 
         /// One layer's operands as raw pointers (lengths checked by the caller).
@@ -714,5 +714,134 @@ impl MlpGrads {
             out.push(b);
         }
         out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    /// `act(in · W + b)` the plain way, in f64.
+    fn naive(n: usize, layer: &Layer, input: &[f32], relu: bool) -> Vec<f64> {
+        let (k, c) = (layer.inputs, layer.outputs);
+        let mut out = vec![0f64; n * c];
+        for r in 0..n {
+            for j in 0..c {
+                let mut v = f64::from(layer.bias[j]);
+                for i in 0..k {
+                    v += f64::from(input[r * k + i]) * f64::from(layer.weights[i * c + j]);
+                }
+                out[r * c + j] = if relu { v.max(0.0) } else { v };
+            }
+        }
+        out
+    }
+
+    fn layer(k: usize, c: usize, rng: &mut rand_pcg::Pcg64Mcg) -> Layer {
+        Layer {
+            inputs: k,
+            outputs: c,
+            weights: (0..k * c).map(|_| rng.gen_range(-1.0..1.0)).collect(),
+            bias: (0..c).map(|_| rng.gen_range(-1.0..1.0)).collect(),
+        }
+    }
+
+    fn close(got: &[f32], want: &[f64]) {
+        assert_eq!(got.len(), want.len());
+        for (g, w) in got.iter().zip(want) {
+            assert!(
+                (f64::from(*g) - w).abs() < 1e-4 * w.abs().max(1.0),
+                "{g} vs {w}"
+            );
+        }
+    }
+
+    #[test]
+    fn every_tiled_kernel_matches_the_plain_product() {
+        let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(4);
+        for &(n, k, c) in &[
+            (1, 39, 64),
+            (7, 39, 64),
+            (13, 64, 32),
+            (25, 5, 16),
+            (6, 3, 48),
+        ] {
+            let l = layer(k, c, &mut rng);
+            let input: Vec<f32> = (0..n * k).map(|_| rng.gen_range(-1.0..1.0)).collect();
+            for relu in [false, true] {
+                let want = naive(n, &l, &input, relu);
+                let mut out = vec![f32::NAN; n * c];
+                if tiles::dense_layer(n, &l, &input, relu, &mut out) {
+                    close(&out, &want);
+                }
+                #[cfg(target_arch = "x86_64")]
+                {
+                    use std::arch::is_x86_feature_detected as has;
+                    let mut out = vec![f32::NAN; n * c];
+                    let p = tiles::x86::Panel {
+                        n,
+                        k,
+                        cols: c,
+                        a: input.as_ptr(),
+                        w: l.weights.as_ptr(),
+                        bias: l.bias.as_ptr(),
+                        out: out.as_mut_ptr(),
+                        relu,
+                    };
+                    if has!("avx2") && has!("fma") && c % 16 == 0 {
+                        // SAFETY: features checked; lengths are exactly n·k, k·c, c, n·c.
+                        unsafe { tiles::x86::avx2::<6, 2>(&p) };
+                        close(&out, &want);
+                    }
+                    if has!("avx512f") && c % 16 == 0 {
+                        // SAFETY: as above.
+                        unsafe { tiles::x86::avx512::<12, 1>(&p) };
+                        close(&out, &want);
+                    }
+                }
+                // The sgemm path of the forward pass for the same layer.
+                let mut mm = vec![0f32; n * c];
+                matmul(n, k, c, &input, &l.weights, &mut mm);
+                for (row, _) in mm.chunks_exact_mut(c).zip(0..n) {
+                    for (v, b) in row.iter_mut().zip(&l.bias) {
+                        *v += b;
+                        if relu {
+                            *v = v.max(0.0);
+                        }
+                    }
+                }
+                close(&mm, &want);
+            }
+        }
+    }
+
+    #[test]
+    fn few_row_kernels_match_the_plain_product() {
+        let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(5);
+        let l = layer(39, 64, &mut rng);
+        let delta: Vec<f32> = (0..2 * 64).map(|_| rng.gen_range(-1.0..1.0)).collect();
+        // delta · Wᵀ (2 × 39) through the dot-product kernel.
+        let mut got = vec![0f32; 2 * 39];
+        gemm(
+            2,
+            64,
+            39,
+            &delta,
+            (64, 1),
+            &l.weights,
+            (1, 64),
+            0.0,
+            &mut got,
+            39,
+        );
+        for r in 0..2 {
+            for j in 0..39 {
+                let want: f64 = (0..64)
+                    .map(|o| f64::from(delta[r * 64 + o]) * f64::from(l.weights[j * 64 + o]))
+                    .sum();
+                close(&got[r * 39 + j..r * 39 + j + 1], &[want]);
+            }
+        }
     }
 }
