@@ -120,6 +120,18 @@ pub enum Cmd {
         #[arg(long)]
         dry_run: bool,
     },
+    /// Times the planners on the thesis' settings beside the machine's matmul rate.
+    Bench {
+        /// Print one JSON object instead of the table.
+        #[arg(long)]
+        json: bool,
+        /// Threads per planner (and for the roofline). Default 1.
+        #[arg(long, default_value_t = 1)]
+        threads: usize,
+        /// Timed plans per planner after the warm-up. Default 200.
+        #[arg(long, default_value_t = 200)]
+        plans: usize,
+    },
     /// Measures the target joint positions and tracked points of a keyframe.
     Targets {
         config: PathBuf,
@@ -225,6 +237,18 @@ pub fn main_result(cli: Cli) -> Result<()> {
                 );
             }
             Ok(())
+        }
+        Cmd::Bench {
+            json,
+            threads,
+            plans,
+        } => {
+            let opts = crate::bench::BenchOptions {
+                threads,
+                plans,
+                ..Default::default()
+            };
+            crate::bench::main(&opts, json)
         }
         Cmd::Targets {
             config: c,

@@ -6,8 +6,8 @@
 //! `ORACLE_CONFIG`, `ORACLE_SAMPLES`, `ORACLE_ITERATIONS`, `ORACLE_STEPS` override the
 //! config file, K, CEM iterations and episode length.
 
-use std::cell::RefCell;
 use std::path::PathBuf;
+use std::sync::Mutex;
 
 use mbmpc::cost::Cost;
 use mbmpc::model::{Dynamics, Workspace};
@@ -17,7 +17,7 @@ use mbmpc::sim::{state_vector, Plant};
 /// The simulator as a batched one-step model: each row is set into the plant (q, q̇),
 /// stepped one control period and observed.
 struct SimDynamics {
-    plant: RefCell<Plant>,
+    plant: Mutex<Plant>,
     n: usize,
     m: usize,
 }
@@ -32,7 +32,7 @@ impl Dynamics for SimDynamics {
     fn step(&self, xs: &[f32], us: &[f32], rows: usize, x_next: &mut [f32], _ws: &mut Workspace) {
         let (n, m) = (self.n, self.m);
         let dofs = self.m;
-        let mut p = self.plant.borrow_mut();
+        let mut p = self.plant.lock().expect("plant lock");
         for r in 0..rows {
             let x = &xs[r * n..(r + 1) * n];
             let q: Vec<f64> = x[..dofs].iter().map(|&v| f64::from(v)).collect();
@@ -110,7 +110,7 @@ fn oracle_mpc_over_the_true_simulator() {
     let hi: Vec<f32> = cfg.task.action_high.iter().map(|&v| v as f32).collect();
     let mut planner = planner::build(&cfg.planner, &lo, &hi, 7).expect("planner");
     let model = SimDynamics {
-        plant: RefCell::new(Plant::load(&cfg.plant).expect("plant")),
+        plant: Mutex::new(Plant::load(&cfg.plant).expect("plant")),
         n,
         m,
     };

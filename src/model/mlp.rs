@@ -62,6 +62,8 @@ pub struct Workspace {
     pub(crate) grad_input: Vec<f32>,
     /// Free scratch for callers of the MLP (e.g. the de-normalised output gradient).
     pub(crate) scratch: Vec<f32>,
+    /// Second free scratch for callers (e.g. reciprocal standard deviations).
+    pub(crate) scratch2: Vec<f32>,
     /// Row count of the last forward pass.
     pub(crate) rows: usize,
 }
@@ -73,9 +75,16 @@ impl Workspace {
     }
 }
 
+/// Row counts up to this use [`small`]'s matrix-vector loops instead of `sgemm`, whose
+/// packing of both operands costs more than the product for a handful of rows (the
+/// gradient planner's single sequence, cart-pole's small populations).
+pub const SMALL_ROWS: usize = 4;
+
 /// `c = a · b + beta · c` with explicit strides: m × k times k × n.
 ///
 /// Bounds are checked here (cheaply, once per call) because `sgemm` takes raw pointers.
+/// Which kernel runs depends on `m` and the strides only, so a row's result does not
+/// depend on how many other rows share the call beyond that.
 #[allow(clippy::too_many_arguments)]
 fn gemm(
     m: usize,
@@ -96,6 +105,27 @@ fn gemm(
     // Invariants of this module's callers; a failure is a bug, never data-dependent.
     assert!(k == 0 || (a.len() > last(m, k, rsa, csa) && b.len() > last(k, n, rsb, csb)));
     assert!(c.len() > last(m, n, rsc, 1));
+    let mut a_buf = [0f32; 256];
+    if m <= SMALL_ROWS && k > 0 && (csb == 1 || rsb == 1) && (csa == 1 || k <= a_buf.len()) {
+        for r in 0..m {
+            let c_row = &mut c[r * rsc..r * rsc + n];
+            // The row of a as a contiguous slice (copied when strided).
+            let a_row: &[f32] = if csa == 1 {
+                &a[r * rsa..r * rsa + k]
+            } else {
+                for (i, v) in a_buf[..k].iter_mut().enumerate() {
+                    *v = a[r * rsa + i * csa];
+                }
+                &a_buf[..k]
+            };
+            if csb == 1 {
+                small::row_times_matrix(a_row, b, rsb, beta, c_row);
+            } else {
+                small::row_times_transposed(a_row, b, csb, beta, c_row);
+            }
+        }
+        return;
+    }
     // SAFETY: the asserts above keep every element sgemm touches inside the slices.
     unsafe {
         matrixmultiply::sgemm(
@@ -114,6 +144,331 @@ fn gemm(
             rsc as isize,
             1,
         );
+    }
+}
+
+/// `c = a · b` for row-major `a` (m × k), `b` (k × n) and `c` (m × n), through the same
+/// kernels as the MLP's passes (the `bench` roofline measures this).
+///
+/// # Panics
+/// If a slice is shorter than its shape.
+pub fn matmul(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], c: &mut [f32]) {
+    gemm(m, k, n, a, (k, 1), b, (n, 1), 0.0, c, n);
+}
+
+/// Runs `f` compiled for the widest vector instructions this CPU has (AVX-512 or AVX2
+/// with FMA, detected at run time; plain otherwise), so that the elementwise loops `f`
+/// inlines (normalisation, cost terms, sampling) are vectorised as wide as the matrix
+/// kernels. Only what `f` inlines benefits; the arithmetic it asks for is the same.
+#[inline(always)]
+pub fn with_wide_vectors<R>(f: impl FnOnce() -> R) -> R {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::is_x86_feature_detected as has;
+        if has!("avx512f") {
+            // SAFETY: the CPU has the feature the function is compiled for.
+            return unsafe { wide::avx512(f) };
+        }
+        if has!("avx2") && has!("fma") {
+            // SAFETY: as above.
+            return unsafe { wide::avx2(f) };
+        }
+    }
+    f()
+}
+
+#[cfg(target_arch = "x86_64")]
+mod wide {
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn avx512<R>(f: impl FnOnce() -> R) -> R {
+        f()
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn avx2<R>(f: impl FnOnce() -> R) -> R {
+        f()
+    }
+}
+
+/// `out = in · W + b` for `n` rows of `layer` through the tiled kernels of the forward
+/// pass, if this CPU and the layer's width have one (returns false otherwise and leaves
+/// `out` alone). The `bench` roofline measures this beside [`matmul`].
+pub fn dense_product(n: usize, layer: &Layer, input: &[f32], out: &mut [f32]) -> bool {
+    tiles::dense_layer(n, layer, input, false, out)
+}
+
+/// A dense layer `out = act(in · W + b)` for many rows without packing either operand:
+/// W's rows are already contiguous panels, so a register tile of R rows × C columns
+/// accumulates `in[r, i] · W[i, c..c + C]` over i with the weights streaming from L1, and
+/// the bias and ReLU are applied to the tile before it is stored. Compiled for AVX-512 or
+/// AVX2 with FMA when the CPU has them (detected at run time); elsewhere, or for widths
+/// the tiles do not divide, the caller falls back to `sgemm`. Each output element is the
+/// same FMA chain over i in order whatever tile it falls in, so a row's result does not
+/// depend on the other rows of the call.
+mod tiles {
+    use super::Layer;
+
+    /// Computes the layer into `out` (n × outputs) and returns true, or returns false
+    /// (touching nothing) when no tiled kernel fits this CPU and shape.
+    pub(super) fn dense_layer(
+        n: usize,
+        layer: &Layer,
+        input: &[f32],
+        relu: bool,
+        out: &mut [f32],
+    ) -> bool {
+        let (k, c) = (layer.inputs, layer.outputs);
+        if k == 0
+            || input.len() < n * k
+            || out.len() < n * c
+            || layer.weights.len() < k * c
+            || layer.bias.len() < c
+        {
+            return false;
+        }
+        #[cfg(target_arch = "x86_64")]
+        {
+            use std::arch::is_x86_feature_detected as has;
+            let p = x86::Panel {
+                n,
+                k,
+                cols: c,
+                a: input.as_ptr(),
+                w: layer.weights.as_ptr(),
+                bias: layer.bias.as_ptr(),
+                out: out.as_mut_ptr(),
+                relu,
+            };
+            // SAFETY: the CPU has the features each function is compiled for, the slice
+            // lengths were checked above, and each call's column panel divides `c`.
+            unsafe {
+                if has!("avx512f") {
+                    if c % 64 == 0 {
+                        x86::avx512::<6, 4>(&p);
+                        return true;
+                    }
+                    if c % 32 == 0 {
+                        x86::avx512::<12, 2>(&p);
+                        return true;
+                    }
+                    if c % 16 == 0 {
+                        x86::avx512::<12, 1>(&p);
+                        return true;
+                    }
+                }
+                if has!("avx2") && has!("fma") && c % 16 == 0 {
+                    x86::avx2::<6, 2>(&p);
+                    return true;
+                }
+            }
+        }
+        let _ = (n, input, relu, out);
+        false
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    pub(super) mod x86 {
+        use std::arch::x86_64::*;
+
+        /// One layer's operands as raw pointers (lengths checked by the caller).
+        pub(in super::super) struct Panel {
+            pub n: usize,
+            pub k: usize,
+            pub cols: usize,
+            pub a: *const f32,
+            pub w: *const f32,
+            pub bias: *const f32,
+            pub out: *mut f32,
+            pub relu: bool,
+        }
+
+        /// Tiles of R rows × 16·V columns in zmm registers.
+        #[target_feature(enable = "avx512f")]
+        pub(in super::super) unsafe fn avx512<const R: usize, const V: usize>(p: &Panel) {
+            for c0 in (0..p.cols).step_by(16 * V) {
+                let mut r0 = 0;
+                while r0 + R <= p.n {
+                    tile512::<R, V>(p, r0, c0);
+                    r0 += R;
+                }
+                while r0 < p.n {
+                    tile512::<1, V>(p, r0, c0);
+                    r0 += 1;
+                }
+            }
+        }
+
+        #[inline(always)]
+        unsafe fn tile512<const R: usize, const V: usize>(p: &Panel, r0: usize, c0: usize) {
+            let mut acc = [[_mm512_setzero_ps(); V]; R];
+            for i in 0..p.k {
+                let wp = p.w.add(i * p.cols + c0);
+                let mut wv = [_mm512_setzero_ps(); V];
+                for (v, w) in wv.iter_mut().enumerate() {
+                    *w = _mm512_loadu_ps(wp.add(16 * v));
+                }
+                for (r, acc_r) in acc.iter_mut().enumerate() {
+                    let av = _mm512_set1_ps(*p.a.add((r0 + r) * p.k + i));
+                    for (x, w) in acc_r.iter_mut().zip(&wv) {
+                        *x = _mm512_fmadd_ps(av, *w, *x);
+                    }
+                }
+            }
+            let zero = _mm512_setzero_ps();
+            for v in 0..V {
+                let b = _mm512_loadu_ps(p.bias.add(c0 + 16 * v));
+                for (r, acc_r) in acc.iter().enumerate() {
+                    let mut z = _mm512_add_ps(acc_r[v], b);
+                    if p.relu {
+                        z = _mm512_max_ps(z, zero);
+                    }
+                    _mm512_storeu_ps(p.out.add((r0 + r) * p.cols + c0 + 16 * v), z);
+                }
+            }
+        }
+
+        /// Tiles of R rows × 8·V columns in ymm registers.
+        #[target_feature(enable = "avx2,fma")]
+        pub(in super::super) unsafe fn avx2<const R: usize, const V: usize>(p: &Panel) {
+            for c0 in (0..p.cols).step_by(8 * V) {
+                let mut r0 = 0;
+                while r0 + R <= p.n {
+                    tile256::<R, V>(p, r0, c0);
+                    r0 += R;
+                }
+                while r0 < p.n {
+                    tile256::<1, V>(p, r0, c0);
+                    r0 += 1;
+                }
+            }
+        }
+
+        #[inline(always)]
+        unsafe fn tile256<const R: usize, const V: usize>(p: &Panel, r0: usize, c0: usize) {
+            let mut acc = [[_mm256_setzero_ps(); V]; R];
+            for i in 0..p.k {
+                let wp = p.w.add(i * p.cols + c0);
+                let mut wv = [_mm256_setzero_ps(); V];
+                for (v, w) in wv.iter_mut().enumerate() {
+                    *w = _mm256_loadu_ps(wp.add(8 * v));
+                }
+                for (r, acc_r) in acc.iter_mut().enumerate() {
+                    let av = _mm256_set1_ps(*p.a.add((r0 + r) * p.k + i));
+                    for (x, w) in acc_r.iter_mut().zip(&wv) {
+                        *x = _mm256_fmadd_ps(av, *w, *x);
+                    }
+                }
+            }
+            let zero = _mm256_setzero_ps();
+            for v in 0..V {
+                let b = _mm256_loadu_ps(p.bias.add(c0 + 8 * v));
+                for (r, acc_r) in acc.iter().enumerate() {
+                    let mut z = _mm256_add_ps(acc_r[v], b);
+                    if p.relu {
+                        z = _mm256_max_ps(z, zero);
+                    }
+                    _mm256_storeu_ps(p.out.add((r0 + r) * p.cols + c0 + 8 * v), z);
+                }
+            }
+        }
+    }
+}
+
+/// Matrix-vector kernels for one row at a time, written so that the compiler vectorises
+/// them; on x86-64 with AVX2 and FMA (detected at run time, as `matrixmultiply` does) the
+/// same code is compiled a second time for those instructions.
+mod small {
+    /// `c = a · B + beta · c` for one row `a` (k values) and B row-major with row stride
+    /// `rsb` (each of the k rows of B contiguous).
+    pub(super) fn row_times_matrix(a: &[f32], b: &[f32], rsb: usize, beta: f32, c: &mut [f32]) {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            // SAFETY: the CPU has the features the function is compiled for.
+            unsafe { axpy_rows_fma(a, b, rsb, beta, c) };
+            return;
+        }
+        axpy_rows::<false>(a, b, rsb, beta, c);
+    }
+
+    /// `c[j] = Σ_i a_i · B[i, j] + beta · c[j]` where column j of B is contiguous at
+    /// `b[j · csb..]` (B is the transpose of a row-major matrix).
+    pub(super) fn row_times_transposed(a: &[f32], b: &[f32], csb: usize, beta: f32, c: &mut [f32]) {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            // SAFETY: the CPU has the features the function is compiled for.
+            unsafe { dots_fma(a, b, csb, beta, c) };
+            return;
+        }
+        dots::<false>(a, b, csb, beta, c);
+    }
+
+    #[inline(always)]
+    fn madd<const FMA: bool>(x: f32, y: f32, acc: f32) -> f32 {
+        if FMA {
+            x.mul_add(y, acc)
+        } else {
+            x * y + acc
+        }
+    }
+
+    #[inline(always)]
+    fn axpy_rows<const FMA: bool>(a: &[f32], b: &[f32], rsb: usize, beta: f32, c: &mut [f32]) {
+        let n = c.len();
+        if beta == 0.0 {
+            c.fill(0.0);
+        } else if beta != 1.0 {
+            c.iter_mut().for_each(|v| *v *= beta);
+        }
+        for (i, &av) in a.iter().enumerate() {
+            let row = &b[i * rsb..i * rsb + n];
+            for (cv, bv) in c.iter_mut().zip(row) {
+                *cv = madd::<FMA>(av, *bv, *cv);
+            }
+        }
+    }
+
+    #[inline(always)]
+    fn dots<const FMA: bool>(a: &[f32], b: &[f32], csb: usize, beta: f32, c: &mut [f32]) {
+        const LANES: usize = 16;
+        let k = a.len();
+        for (j, cv) in c.iter_mut().enumerate() {
+            let col = &b[j * csb..j * csb + k];
+            let mut acc = [0f32; LANES];
+            let mut ac = a.chunks_exact(LANES);
+            let mut bc = col.chunks_exact(LANES);
+            for (x, y) in (&mut ac).zip(&mut bc) {
+                for l in 0..LANES {
+                    acc[l] = madd::<FMA>(x[l], y[l], acc[l]);
+                }
+            }
+            // Pairwise, so that the reduction is a few vector adds.
+            let mut w = LANES;
+            while w > 1 {
+                w /= 2;
+                for l in 0..w {
+                    acc[l] += acc[l + w];
+                }
+            }
+            let mut sum = acc[0];
+            for (x, y) in ac.remainder().iter().zip(bc.remainder()) {
+                sum = madd::<FMA>(*x, *y, sum);
+            }
+            *cv = if beta == 0.0 { sum } else { sum + beta * *cv };
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn axpy_rows_fma(a: &[f32], b: &[f32], rsb: usize, beta: f32, c: &mut [f32]) {
+        axpy_rows::<true>(a, b, rsb, beta, c);
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn dots_fma(a: &[f32], b: &[f32], csb: usize, beta: f32, c: &mut [f32]) {
+        dots::<true>(a, b, csb, beta, c);
     }
 }
 
@@ -217,8 +572,9 @@ impl Mlp {
             let input = &done[l];
             let out = &mut rest[0];
             resize(out, n * layer.outputs);
-            for row in out.chunks_exact_mut(layer.outputs) {
-                row.copy_from_slice(&layer.bias);
+            let relu = l + 1 < self.layers.len();
+            if tiles::dense_layer(n, layer, input, relu, out) {
+                continue;
             }
             gemm(
                 n,
@@ -228,13 +584,15 @@ impl Mlp {
                 (layer.inputs, 1),
                 &layer.weights,
                 (layer.outputs, 1),
-                1.0,
+                0.0,
                 out,
                 layer.outputs,
             );
-            if l + 1 < self.layers.len() {
-                for v in out.iter_mut() {
-                    *v = v.max(0.0);
+            // Bias and (for hidden layers) the ReLU in one pass over the product.
+            for row in out.chunks_exact_mut(layer.outputs) {
+                for (v, b) in row.iter_mut().zip(&layer.bias) {
+                    let z = *v + b;
+                    *v = if relu { z.max(0.0) } else { z };
                 }
             }
         }
@@ -356,5 +714,134 @@ impl MlpGrads {
             out.push(b);
         }
         out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    /// `act(in · W + b)` the plain way, in f64.
+    fn naive(n: usize, layer: &Layer, input: &[f32], relu: bool) -> Vec<f64> {
+        let (k, c) = (layer.inputs, layer.outputs);
+        let mut out = vec![0f64; n * c];
+        for r in 0..n {
+            for j in 0..c {
+                let mut v = f64::from(layer.bias[j]);
+                for i in 0..k {
+                    v += f64::from(input[r * k + i]) * f64::from(layer.weights[i * c + j]);
+                }
+                out[r * c + j] = if relu { v.max(0.0) } else { v };
+            }
+        }
+        out
+    }
+
+    fn layer(k: usize, c: usize, rng: &mut rand_pcg::Pcg64Mcg) -> Layer {
+        Layer {
+            inputs: k,
+            outputs: c,
+            weights: (0..k * c).map(|_| rng.gen_range(-1.0..1.0)).collect(),
+            bias: (0..c).map(|_| rng.gen_range(-1.0..1.0)).collect(),
+        }
+    }
+
+    fn close(got: &[f32], want: &[f64]) {
+        assert_eq!(got.len(), want.len());
+        for (g, w) in got.iter().zip(want) {
+            assert!(
+                (f64::from(*g) - w).abs() < 1e-4 * w.abs().max(1.0),
+                "{g} vs {w}"
+            );
+        }
+    }
+
+    #[test]
+    fn every_tiled_kernel_matches_the_plain_product() {
+        let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(4);
+        for &(n, k, c) in &[
+            (1, 39, 64),
+            (7, 39, 64),
+            (13, 64, 32),
+            (25, 5, 16),
+            (6, 3, 48),
+        ] {
+            let l = layer(k, c, &mut rng);
+            let input: Vec<f32> = (0..n * k).map(|_| rng.gen_range(-1.0..1.0)).collect();
+            for relu in [false, true] {
+                let want = naive(n, &l, &input, relu);
+                let mut out = vec![f32::NAN; n * c];
+                if tiles::dense_layer(n, &l, &input, relu, &mut out) {
+                    close(&out, &want);
+                }
+                #[cfg(target_arch = "x86_64")]
+                {
+                    use std::arch::is_x86_feature_detected as has;
+                    let mut out = vec![f32::NAN; n * c];
+                    let p = tiles::x86::Panel {
+                        n,
+                        k,
+                        cols: c,
+                        a: input.as_ptr(),
+                        w: l.weights.as_ptr(),
+                        bias: l.bias.as_ptr(),
+                        out: out.as_mut_ptr(),
+                        relu,
+                    };
+                    if has!("avx2") && has!("fma") && c % 16 == 0 {
+                        // SAFETY: features checked; lengths are exactly n·k, k·c, c, n·c.
+                        unsafe { tiles::x86::avx2::<6, 2>(&p) };
+                        close(&out, &want);
+                    }
+                    if has!("avx512f") && c % 16 == 0 {
+                        // SAFETY: as above.
+                        unsafe { tiles::x86::avx512::<12, 1>(&p) };
+                        close(&out, &want);
+                    }
+                }
+                // The sgemm path of the forward pass for the same layer.
+                let mut mm = vec![0f32; n * c];
+                matmul(n, k, c, &input, &l.weights, &mut mm);
+                for (row, _) in mm.chunks_exact_mut(c).zip(0..n) {
+                    for (v, b) in row.iter_mut().zip(&l.bias) {
+                        *v += b;
+                        if relu {
+                            *v = v.max(0.0);
+                        }
+                    }
+                }
+                close(&mm, &want);
+            }
+        }
+    }
+
+    #[test]
+    fn few_row_kernels_match_the_plain_product() {
+        let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(5);
+        let l = layer(39, 64, &mut rng);
+        let delta: Vec<f32> = (0..2 * 64).map(|_| rng.gen_range(-1.0..1.0)).collect();
+        // delta · Wᵀ (2 × 39) through the dot-product kernel.
+        let mut got = vec![0f32; 2 * 39];
+        gemm(
+            2,
+            64,
+            39,
+            &delta,
+            (64, 1),
+            &l.weights,
+            (1, 64),
+            0.0,
+            &mut got,
+            39,
+        );
+        for r in 0..2 {
+            for j in 0..39 {
+                let want: f64 = (0..64)
+                    .map(|o| f64::from(delta[r * 64 + o]) * f64::from(l.weights[j * 64 + o]))
+                    .sum();
+                close(&got[r * 39 + j..r * 39 + j + 1], &[want]);
+            }
+        }
     }
 }
