@@ -556,6 +556,45 @@ impl Plant {
         &self.path
     }
 
+    /// MuJoCo's integration state (`mj_getState` with `mjSTATE_INTEGRATION`: time, qpos,
+    /// qvel, act, warm start, ctrl, applied forces, mocap, user data): everything the next
+    /// [`Plant::step`] depends on. The FMU saves and restores its state with this.
+    pub fn physics_state(&self) -> Vec<f64> {
+        self.data
+            .state(MjtState::mjSTATE_INTEGRATION as u32)
+            .into_vec()
+    }
+
+    /// Restores a [`Plant::physics_state`] (`mj_setState`) and runs mj_forward.
+    ///
+    /// # Errors
+    /// [`PlantError::Config`] when the vector has the wrong length (another model) or a
+    /// non-finite entry; the plant is unchanged.
+    pub fn set_physics_state(&mut self, state: &[f64]) -> Result<(), PlantError> {
+        let spec = MjtState::mjSTATE_INTEGRATION as u32;
+        let n = self.data.model().state_size(spec);
+        if state.len() != n {
+            return Err(PlantError::Config {
+                field: "physics_state",
+                problem: format!("has {} entries, this model's state has {n}", state.len()),
+            });
+        }
+        if state.iter().any(|x| !x.is_finite()) {
+            return Err(PlantError::Config {
+                field: "physics_state",
+                problem: "has a non-finite entry".into(),
+            });
+        }
+        self.data
+            .set_state(state, spec)
+            .map_err(|e| PlantError::Config {
+                field: "physics_state",
+                problem: e.to_string(),
+            })?;
+        self.data.forward();
+        Ok(())
+    }
+
     /// The MuJoCo data (and through it the model), for diagnostics and tests.
     pub fn data(&self) -> &MjData<Box<MjModel>> {
         &self.data
