@@ -68,6 +68,11 @@ pub enum Cmd {
         #[arg(long)]
         quiet: bool,
     },
+    /// Packages the MPC controller or the MuJoCo plant as an FMI Co-Simulation FMU.
+    Fmu {
+        #[command(subcommand)]
+        what: crate::fmu::cli::FmuCmd,
+    },
     /// Measures the target joint positions and tracked points of a keyframe.
     Targets {
         config: PathBuf,
@@ -118,6 +123,7 @@ pub fn main_result(cli: Cli) -> Result<()> {
             let opts = crate::run::RunOptions { out, sets, quiet };
             crate::run::run(&c, &opts).map(|_| ())
         }
+        Cmd::Fmu { what } => crate::fmu::cli::run(what),
         Cmd::Targets {
             config: c,
             keyframe,

@@ -9,6 +9,7 @@ pub mod controller;
 pub mod cost;
 pub mod dataset;
 pub mod evaluate;
+pub mod fmu;
 pub mod fsutil;
 pub mod lcm;
 pub mod logger;
