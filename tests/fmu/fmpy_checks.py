@@ -13,7 +13,7 @@ import ctypes
 import json
 import os
 import shutil
-import sys
+import struct
 import tempfile
 
 import numpy as np
@@ -55,7 +55,16 @@ class Fmu:
         if self.v3:
             self.f.instantiate(logMessage=log3)
         else:
-            self.f.instantiate(callbacks=None, loggingOn=False)
+            from fmpy.fmi2 import (fmi2CallbackFunctions, fmi2CallbackLoggerTYPE,
+                                   fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
+                                   fmi2StepFinishedTYPE)
+            cb = fmi2CallbackFunctions()
+            cb.logger = fmi2CallbackLoggerTYPE(log2)
+            cb.allocateMemory = fmi2CallbackAllocateMemoryTYPE(lambda n, s: None)
+            cb.freeMemory = fmi2CallbackFreeMemoryTYPE(lambda p: None)
+            cb.stepFinished = fmi2StepFinishedTYPE()
+            self.callbacks = cb
+            self.f.instantiate(callbacks=cb, loggingOn=False)
 
     def init(self, params=None, t0=0.0):
         params = params or {}
@@ -99,6 +108,11 @@ class Fmu:
         shutil.rmtree(self.dir, ignore_errors=True)
 
 
+def bits(x):
+    """The IEEE-754 bits of a double, so that the Rust side compares exactly."""
+    return struct.unpack("<Q", struct.pack("<d", x))[0]
+
+
 def names(md, causality):
     return [v.name for v in md.modelVariables if v.causality == causality]
 
@@ -136,6 +150,8 @@ def cosim(args):
     ctl.free()
     print(json.dumps({
         "states": states, "actions": actions, "predicted_cost": costs,
+        "action_bits": [[bits(v) for v in a] for a in actions],
+        "state_bits": [[bits(v) for v in x] for x in states],
         "balanced": balanced, "max_abs_theta": max(abs(v) for v in theta) if theta else None,
         "state_names": xs, "action_names": us,
     }))
@@ -219,7 +235,8 @@ def save(args):
     (f.f.setFMUState if f.v3 else f.f.setFMUstate)(st)
     again, _ = run_plant(f, xs, us, t, 10, period)
     f.free()
-    print(json.dumps({"t": t, "after": after, "rollback_same": again == after}))
+    print(json.dumps({"t": repr(t), "after": after, "rollback_same": again == after,
+                      "after_bits": [[bits(v) for v in x] for x in after]}))
 
 
 def restore(args):
@@ -230,20 +247,22 @@ def restore(args):
     f.init({"seed": 0})
     with open(args.state, "rb") as fh:
         blob = fh.read()
-    st = f.f.deSerializeFMUState(blob) if f.v3 else f.f.deSerializeFMUstate(blob)
+    if f.v3:
+        from fmpy.fmi3 import fmi3FMUState
+        st = fmi3FMUState()
+        f.f.deserializeFMUState(blob, st)
+    else:
+        st = f.f.deSerializeFMUstate(blob)
     (f.f.setFMUState if f.v3 else f.f.setFMUstate)(st)
     after, _ = run_plant(f, xs, us, args.t, 10, period)
     f.free()
-    print(json.dumps({"after": after}))
+    print(json.dumps({"after": after, "after_bits": [[bits(v) for v in x] for x in after]}))
 
 
 def errors(args):
     """Calls out of order: each must return an error status (FMPy raises) and log."""
     f = Fmu(args.fmu, "errors")
     f.instantiate()
-    if not f.v3:
-        # FMU2Slave's default logger prints; capture through ours instead.
-        pass
     results = {}
 
     def attempt(label, fn):

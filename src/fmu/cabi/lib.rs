@@ -318,8 +318,12 @@ pub(crate) fn deserialize(h: &mut Handle, func: &str, buf: *const u8, size: usiz
     };
     match Saved::from_bytes(bytes) {
         Ok(s) => {
-            // SAFETY: checked non-NULL.
-            unsafe { *state = state_new(s) };
+            // SAFETY: checked non-NULL; a live state given back is reused.
+            let current = unsafe { *state };
+            match state_ref(current) {
+                Some(old) => *old = s,
+                None => unsafe { *state = state_new(s) },
+            }
             Status::Ok
         }
         Err(why) => h.inst.error(func, &why),
