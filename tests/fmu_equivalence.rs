@@ -16,7 +16,9 @@ use std::time::{Duration, Instant};
 use common::{unique_lcm_url, ChildGuard};
 use fixture::{config, fixture, fmpy};
 use mbmpc::lcm::transport::Lcm;
-use mbmpc::msg::{episode_control_t, model_update_t, process_status_t, robot_command_t, robot_state_t};
+use mbmpc::msg::{
+    episode_control_t, model_update_t, process_status_t, robot_command_t, robot_state_t,
+};
 
 const SEED: i64 = 11;
 const STEPS: usize = 100;
@@ -30,8 +32,12 @@ fn role(role: &str, url: &str) -> Command {
 /// Actions and states of one MPC episode through `mbmpc sim` + `mbmpc control`.
 fn lcm_episode(url: &str, model: &std::path::Path) -> (Vec<f64>, Vec<Vec<f64>>) {
     let mut lcm = Lcm::new(Some(url)).unwrap();
-    let status = lcm.subscribe::<process_status_t>("MBMPC_PROCESS_STATUS").unwrap();
-    let replies = lcm.subscribe::<model_update_t>("MBMPC_MODEL_STATUS").unwrap();
+    let status = lcm
+        .subscribe::<process_status_t>("MBMPC_PROCESS_STATUS")
+        .unwrap();
+    let replies = lcm
+        .subscribe::<model_update_t>("MBMPC_MODEL_STATUS")
+        .unwrap();
     let commands = lcm
         .subscribe_with_capacity::<robot_command_t>("MBMPC_COMMAND", 10_000)
         .unwrap();
@@ -98,15 +104,27 @@ fn lcm_episode(url: &str, model: &std::path::Path) -> (Vec<f64>, Vec<Vec<f64>>) 
         ..Default::default()
     };
     lcm.publish("MBMPC_EPISODE", &stop).unwrap();
-    assert_eq!(us.keys().copied().collect::<Vec<_>>(), (0..STEPS as i64).collect::<Vec<_>>());
-    (us.into_values().collect(), xs.into_values().take(STEPS + 1).collect())
+    assert_eq!(
+        us.keys().copied().collect::<Vec<_>>(),
+        (0..STEPS as i64).collect::<Vec<_>>()
+    );
+    (
+        us.into_values().collect(),
+        xs.into_values().take(STEPS + 1).collect(),
+    )
 }
 
 fn bits(v: &serde_json::Value) -> Vec<Vec<u64>> {
     v.as_array()
         .unwrap()
         .iter()
-        .map(|r| r.as_array().unwrap().iter().map(|b| b.as_u64().unwrap()).collect())
+        .map(|r| {
+            r.as_array()
+                .unwrap()
+                .iter()
+                .map(|b| b.as_u64().unwrap())
+                .collect()
+        })
         .collect()
 }
 
@@ -129,7 +147,10 @@ fn fmi_and_lcm_closed_loops_give_the_same_actions_bit_for_bit() {
             ],
             &f.dir,
         );
-        let fmi_u: Vec<f64> = bits(&r["action_bits"]).iter().map(|a| f64::from_bits(a[0])).collect();
+        let fmi_u: Vec<f64> = bits(&r["action_bits"])
+            .iter()
+            .map(|a| f64::from_bits(a[0]))
+            .collect();
         let fmi_x: Vec<Vec<f64>> = bits(&r["state_bits"])
             .iter()
             .map(|x| x.iter().map(|&b| f64::from_bits(b)).collect())

@@ -30,14 +30,27 @@ fn all_four_fmus_validate() {
     let r = fmpy(&args, &f.dir);
     for p in &paths {
         let problems = &r[s(p)];
-        assert_eq!(problems, &serde_json::json!([]), "{}: {problems}", p.display());
+        assert_eq!(
+            problems,
+            &serde_json::json!([]),
+            "{}: {problems}",
+            p.display()
+        );
     }
 }
 
 fn cosim(fmi: u8) {
     let f = fx();
     let r = fmpy(
-        &["cosim", s(&f.fmu("plant", fmi)), s(&f.fmu("controller", fmi)), "--steps", "100", "--seed", "11"],
+        &[
+            "cosim",
+            s(&f.fmu("plant", fmi)),
+            s(&f.fmu("controller", fmi)),
+            "--steps",
+            "100",
+            "--seed",
+            "11",
+        ],
         &f.dir,
     );
     let actions = r["actions"].as_array().unwrap();
@@ -46,7 +59,12 @@ fn cosim(fmi: u8) {
         let u = a[0].as_f64().unwrap();
         assert!(u.is_finite() && u.abs() <= 10.0, "action {u}");
     }
-    assert_eq!(r["balanced"], serde_json::json!(true), "max |theta| {}", r["max_abs_theta"]);
+    assert_eq!(
+        r["balanced"],
+        serde_json::json!(true),
+        "max |theta| {}",
+        r["max_abs_theta"]
+    );
     let theta = r["max_abs_theta"].as_f64().unwrap();
     assert!(theta < 0.2, "max |theta| {theta}");
     // The controller is not idle: it pushes the cart.
@@ -68,12 +86,21 @@ fn simulate_fmu_holds_the_action_between_control_ticks() {
     let f = fx();
     for fmi in [2, 3] {
         let r = fmpy(&["simulate", s(&f.fmu("controller", fmi))], &f.dir);
-        let u: Vec<f64> = r["u"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+        let u: Vec<f64> = r["u"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .collect();
         // Communication step T/2: each action is computed at a tick and held one more step.
         assert!(u.len() >= 20, "{u:?}");
         assert!(u.iter().all(|x| x.is_finite() && x.abs() <= 10.0));
         for k in (1..u.len() - 1).step_by(2) {
-            assert_eq!(u[k], u[k + 1], "held over the half period at sample {k}: {u:?}");
+            assert_eq!(
+                u[k],
+                u[k + 1],
+                "held over the half period at sample {k}: {u:?}"
+            );
         }
         assert!(u.windows(2).any(|w| w[0] != w[1]), "replans: {u:?}");
     }
@@ -84,7 +111,11 @@ fn two_plant_instances_diverge_only_through_their_inputs() {
     let f = fx();
     for fmi in [2, 3] {
         let r = fmpy(&["two-plants", s(&f.fmu("plant", fmi))], &f.dir);
-        assert_eq!(r["identical_while_inputs_equal"], serde_json::json!(true), "{r}");
+        assert_eq!(
+            r["identical_while_inputs_equal"],
+            serde_json::json!(true),
+            "{r}"
+        );
         assert_eq!(r["diverged_at"], serde_json::json!(10), "{r}");
     }
 }
@@ -94,11 +125,25 @@ fn plant_state_restores_in_a_fresh_process() {
     let f = fx();
     for fmi in [2, 3] {
         let state = f.dir.join(format!("state{fmi}.bin"));
-        let saved = fmpy(&["save", s(&f.fmu("plant", fmi)), "--state", s(&state)], &f.dir);
-        assert_eq!(saved["rollback_same"], serde_json::json!(true), "rollback in process");
+        let saved = fmpy(
+            &["save", s(&f.fmu("plant", fmi)), "--state", s(&state)],
+            &f.dir,
+        );
+        assert_eq!(
+            saved["rollback_same"],
+            serde_json::json!(true),
+            "rollback in process"
+        );
         let t = saved["t"].as_str().unwrap().to_string();
         let restored = fmpy(
-            &["restore", s(&f.fmu("plant", fmi)), "--state", s(&state), "--t", &t],
+            &[
+                "restore",
+                s(&f.fmu("plant", fmi)),
+                "--state",
+                s(&state),
+                "--t",
+                &t,
+            ],
             &f.dir,
         );
         assert_eq!(
@@ -121,7 +166,10 @@ fn calls_out_of_order_are_errors_with_a_message() {
                 if call == "good_step" || call == "get_after_errors" {
                     assert_eq!(outcome, "ok", "{kind} FMI {fmi}: {call}");
                 } else {
-                    assert!(outcome.contains("status 3"), "{kind} FMI {fmi}: {call}: {outcome}");
+                    assert!(
+                        outcome.contains("status 3"),
+                        "{kind} FMI {fmi}: {call}: {outcome}"
+                    );
                 }
             }
             let log = r["log"].as_array().unwrap();
@@ -129,7 +177,10 @@ fn calls_out_of_order_are_errors_with_a_message() {
             for entry in log {
                 assert_eq!(entry[0], serde_json::json!(3));
                 assert_eq!(entry[1], serde_json::json!("logStatusError"));
-                assert!(entry[2].as_str().unwrap().starts_with(&format!("fmi{fmi}")), "{entry}");
+                assert!(
+                    entry[2].as_str().unwrap().starts_with(&format!("fmi{fmi}")),
+                    "{entry}"
+                );
             }
         }
     }

@@ -181,8 +181,8 @@ impl ControllerSlave {
     ) -> Result<(ControllerSlave, VarList), FmuError> {
         let path = resources.join(config);
         let text = std::fs::read_to_string(&path).map_err(FmuError::io(&path))?;
-        let base: toml::Value =
-            toml::from_str(&text).map_err(|e| FmuError::Invalid(format!("{}: {e}", path.display())))?;
+        let base: toml::Value = toml::from_str(&text)
+            .map_err(|e| FmuError::Invalid(format!("{}: {e}", path.display())))?;
         let cfg = config_from(&base, resources, mjcf)?;
         let (vars, layout) = variables(&cfg);
         Ok((
@@ -250,7 +250,11 @@ impl ControllerSlave {
 }
 
 /// Deserialises and checks a config whose MJCF lies in `resources`.
-pub(crate) fn config_from(v: &toml::Value, resources: &Path, mjcf: &str) -> Result<Config, FmuError> {
+pub(crate) fn config_from(
+    v: &toml::Value,
+    resources: &Path,
+    mjcf: &str,
+) -> Result<Config, FmuError> {
     let mut cfg = Config::deserialize(v.clone())
         .map_err(|e: toml::de::Error| FmuError::Invalid(format!("FMU config: {e}")))?;
     cfg.plant.model = resources.join(mjcf);
@@ -269,10 +273,12 @@ impl Slave for ControllerSlave {
         self.controller = Some(c);
         self.start = start_time;
         self.tick = 0;
-        for &vr in self.layout.u.iter().chain([
-            &self.layout.compute_time,
-            &self.layout.predicted_cost,
-        ]) {
+        for &vr in self
+            .layout
+            .u
+            .iter()
+            .chain([&self.layout.compute_time, &self.layout.predicted_cost])
+        {
             values[vr as usize] = Value::Real(0.0);
         }
         Ok(())

@@ -238,8 +238,8 @@ impl Instance {
             Status::Warning | Status::Discard => "logStatusWarning",
             Status::Error | Status::Fatal => "logStatusError",
         };
-        let wanted = status >= Status::Warning
-            || (self.logging_on && self.categories.contains(category));
+        let wanted =
+            status >= Status::Warning || (self.logging_on && self.categories.contains(category));
         if let (true, Some(log)) = (wanted, &self.logger) {
             log(status, category, message);
         }
@@ -409,7 +409,10 @@ impl Instance {
         };
         let name = var.name.clone();
         if !var.start.same_type(&value) {
-            return self.error(func, &format!("variable `{name}` (vr {vr}) has another type"));
+            return self.error(
+                func,
+                &format!("variable `{name}` (vr {vr}) has another type"),
+            );
         }
         let settable = match (var.causality, var.variability, self.phase) {
             (Causality::Input, _, _) => true,
@@ -443,7 +446,10 @@ impl Instance {
             return s;
         }
         if !(h.is_finite() && h > 0.0 && t.is_finite()) {
-            return self.error(func, &format!("step size {h} at t = {t}: need a finite h > 0"));
+            return self.error(
+                func,
+                &format!("step size {h} at t = {t}: need a finite h > 0"),
+            );
         }
         let tol = 1e-9 * self.time.abs().max(1.0);
         if (t - self.time).abs() > tol {

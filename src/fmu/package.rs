@@ -185,8 +185,8 @@ pub fn package(opts: &Options) -> Result<Packaged, FmuError> {
         mjcf: mjcf_name,
         model: (opts.kind == Kind::Controller).then(|| "model.json".into()),
     };
-    let manifest_text = serde_json::to_string_pretty(&manifest)
-        .map_err(|e| FmuError::Invalid(e.to_string()))?;
+    let manifest_text =
+        serde_json::to_string_pretty(&manifest).map_err(|e| FmuError::Invalid(e.to_string()))?;
     resources.push((MANIFEST.into(), manifest_text.into_bytes()));
 
     // The shared library and the libraries it needs from outside the system.
@@ -202,13 +202,23 @@ pub fn package(opts: &Options) -> Result<Packaged, FmuError> {
         .map(|(_, _, s)| s.split(':').map(PathBuf::from).collect())
         .unwrap_or_default();
     search.extend(
-        ["/usr/lib/x86_64-linux-gnu", "/lib/x86_64-linux-gnu", "/usr/lib", "/lib"]
-            .iter()
-            .map(PathBuf::from),
+        [
+            "/usr/lib/x86_64-linux-gnu",
+            "/lib/x86_64-linux-gnu",
+            "/usr/lib",
+            "/lib",
+        ]
+        .iter()
+        .map(PathBuf::from),
     );
     elf::set_runpath_origin(&mut lib, &dynamic).map_err(FmuError::Invalid)?;
-    let platform = if opts.fmi == 2 { "linux64" } else { "x86_64-linux" };
-    let mut entries: Vec<(String, Vec<u8>)> = vec![("modelDescription.xml".into(), xml.into_bytes())];
+    let platform = if opts.fmi == 2 {
+        "linux64"
+    } else {
+        "x86_64-linux"
+    };
+    let mut entries: Vec<(String, Vec<u8>)> =
+        vec![("modelDescription.xml".into(), xml.into_bytes())];
     entries.push((format!("binaries/{platform}/{id}.so"), lib));
     for needed in &dynamic.needed {
         if !(needed.starts_with("libmujoco") || needed.starts_with("liblcm")) {
@@ -218,7 +228,12 @@ pub fn package(opts: &Options) -> Result<Packaged, FmuError> {
             .iter()
             .map(|d| d.join(needed))
             .find(|p| p.exists())
-            .ok_or_else(|| FmuError::Invalid(format!("{needed} (needed by {}) not found", lib_path.display())))?;
+            .ok_or_else(|| {
+                FmuError::Invalid(format!(
+                    "{needed} (needed by {}) not found",
+                    lib_path.display()
+                ))
+            })?;
         let bytes = std::fs::read(&found).map_err(FmuError::io(&found))?;
         entries.push((format!("binaries/{platform}/{needed}"), bytes));
     }
@@ -279,7 +294,10 @@ pub fn instantiate(
     if manifest.fmi != fmi {
         return Err((
             logger,
-            format!("this is an FMI {}.0 FMU, instantiated through FMI {fmi}.0", manifest.fmi),
+            format!(
+                "this is an FMI {}.0 FMU, instantiated through FMI {fmi}.0",
+                manifest.fmi
+            ),
         ));
     }
     if let Some(t) = token {
@@ -300,7 +318,9 @@ pub fn instantiate(
             .map(|(s, v)| (Box::new(s) as Box<dyn super::instance::Slave>, v)),
     };
     match built {
-        Ok((slave, vars)) => Ok(Instance::new(name, fmi, slave, vars.vars, logger, logging_on)),
+        Ok((slave, vars)) => Ok(Instance::new(
+            name, fmi, slave, vars.vars, logger, logging_on,
+        )),
         Err(e) => Err((logger, e.to_string())),
     }
 }
@@ -312,7 +332,11 @@ pub mod zip {
         for (i, t) in table.iter_mut().enumerate() {
             let mut c = i as u32;
             for _ in 0..8 {
-                c = if c & 1 != 0 { 0xEDB8_8320 ^ (c >> 1) } else { c >> 1 };
+                c = if c & 1 != 0 {
+                    0xEDB8_8320 ^ (c >> 1)
+                } else {
+                    c >> 1
+                };
             }
             *t = c;
         }
@@ -361,7 +385,11 @@ pub mod zip {
             central.extend(0u16.to_le_bytes()); // comment
             central.extend(0u16.to_le_bytes()); // disk
             central.extend(0u16.to_le_bytes()); // internal attributes
-            let mode: u32 = if name.ends_with(".so") || name.contains(".so.") { 0o100755 } else { 0o100644 };
+            let mode: u32 = if name.ends_with(".so") || name.contains(".so.") {
+                0o100755
+            } else {
+                0o100644
+            };
             central.extend((mode << 16).to_le_bytes());
             central.extend(offset.to_le_bytes());
             central.extend(n);
@@ -399,14 +427,19 @@ pub mod elf {
             .ok_or_else(|| "truncated ELF".to_string())
     }
     fn u64_at(b: &[u8], at: usize) -> Result<u64, String> {
-        let s = b.get(at..at + 8).ok_or_else(|| "truncated ELF".to_string())?;
+        let s = b
+            .get(at..at + 8)
+            .ok_or_else(|| "truncated ELF".to_string())?;
         let mut a = [0u8; 8];
         a.copy_from_slice(s);
         Ok(u64::from_le_bytes(a))
     }
     fn cstr_at(b: &[u8], at: usize) -> Result<(usize, String), String> {
         let rest = b.get(at..).ok_or_else(|| "bad string offset".to_string())?;
-        let len = rest.iter().position(|&c| c == 0).ok_or("unterminated string")?;
+        let len = rest
+            .iter()
+            .position(|&c| c == 0)
+            .ok_or("unterminated string")?;
         Ok((len, String::from_utf8_lossy(&rest[..len]).into_owned()))
     }
 
@@ -472,7 +505,10 @@ pub mod elf {
     /// Overwrites the runpath with `$ORIGIN` (NUL-padded).
     pub fn set_runpath_origin(b: &mut [u8], d: &Dynamic) -> Result<(), String> {
         const ORIGIN: &[u8] = b"$ORIGIN";
-        let (at, len, _) = d.runpath.as_ref().ok_or("the library has no runpath to rewrite")?;
+        let (at, len, _) = d
+            .runpath
+            .as_ref()
+            .ok_or("the library has no runpath to rewrite")?;
         if *len < ORIGIN.len() {
             return Err("the library's runpath is shorter than $ORIGIN".into());
         }

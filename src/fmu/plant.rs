@@ -132,11 +132,15 @@ fn real(values: &[Value], vr: u32) -> f64 {
 
 impl PlantSlave {
     /// Reads the config and the MJCF from an FMU's resources (or any folder).
-    pub fn load(resources: &Path, config: &str, mjcf: &str) -> Result<(PlantSlave, VarList), FmuError> {
+    pub fn load(
+        resources: &Path,
+        config: &str,
+        mjcf: &str,
+    ) -> Result<(PlantSlave, VarList), FmuError> {
         let path = resources.join(config);
         let text = std::fs::read_to_string(&path).map_err(FmuError::io(&path))?;
-        let base: toml::Value =
-            toml::from_str(&text).map_err(|e| FmuError::Invalid(format!("{}: {e}", path.display())))?;
+        let base: toml::Value = toml::from_str(&text)
+            .map_err(|e| FmuError::Invalid(format!("{}: {e}", path.display())))?;
         let cfg = config_from(&base, resources, mjcf)?;
         Self::from_config(&cfg)
     }
@@ -181,7 +185,10 @@ impl PlantSlave {
 impl Slave for PlantSlave {
     fn initialize(&mut self, values: &mut [Value], start_time: f64) -> Result<(), String> {
         let l = &self.layout;
-        let noise = !matches!(values.get(l.initial_noise as usize), Some(Value::Boolean(false)));
+        let noise = !matches!(
+            values.get(l.initial_noise as usize),
+            Some(Value::Boolean(false))
+        );
         let seed = match values.get(l.seed as usize) {
             Some(Value::Integer(s)) if *s >= 0 => *s as u64,
             other => return Err(format!("seed {other:?} must be a non-negative integer")),
@@ -249,7 +256,9 @@ impl Slave for PlantSlave {
         if n > bytes.len() / 8 {
             return Err("corrupt plant state".into());
         }
-        let s = (0..n).map(|_| r.f64()).collect::<Result<Vec<f64>, String>>()?;
+        let s = (0..n)
+            .map(|_| r.f64())
+            .collect::<Result<Vec<f64>, String>>()?;
         let p = self.plant.as_mut().ok_or("the plant is not initialised")?;
         p.set_physics_state(&s).map_err(|e| e.to_string())?;
         self.start = start;

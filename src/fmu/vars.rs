@@ -132,7 +132,10 @@ pub(crate) fn xml_escape(s: &str) -> String {
 pub const LOG_CATEGORIES: [(&str, &str); 3] = [
     ("logEvents", "initialisation, steps and state changes"),
     ("logStatusWarning", "warnings"),
-    ("logStatusError", "errors: bad calls, bad values, failed steps"),
+    (
+        "logStatusError",
+        "errors: bad calls, bad values, failed steps",
+    ),
 ];
 
 fn causality_name(c: Causality) -> &'static str {
@@ -174,7 +177,11 @@ pub fn model_description(d: &Description, vars: &[Var]) -> String {
         xml_escape(&d.token),
         xml_escape(&d.description),
         env!("CARGO_PKG_VERSION"),
-        if fmi3 { "" } else { r#" numberOfEventIndicators="0""# },
+        if fmi3 {
+            ""
+        } else {
+            r#" numberOfEventIndicators="0""#
+        },
     );
     let state = if d.can_get_set_state { "true" } else { "false" };
     if fmi3 {
@@ -234,7 +241,10 @@ pub fn model_description(d: &Description, vars: &[Var]) -> String {
                 v.start.start_text()
             );
         } else {
-            let _ = writeln!(x, r#"    <ScalarVariable {common}><{ty}/></ScalarVariable>"#);
+            let _ = writeln!(
+                x,
+                r#"    <ScalarVariable {common}><{ty}/></ScalarVariable>"#
+            );
         }
     }
     let _ = writeln!(x, "  </ModelVariables>");

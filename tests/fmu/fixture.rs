@@ -62,7 +62,8 @@ static FIXTURE: OnceLock<Fixture> = OnceLock::new();
 
 pub fn fixture(url: &str) -> &'static Fixture {
     FIXTURE.get_or_init(|| {
-        let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(format!("fmu-{}", std::process::id()));
+        let dir =
+            PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(format!("fmu-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         std::fs::create_dir_all(&dir).unwrap();
         let run = dir.join("run");
@@ -85,13 +86,30 @@ pub fn fixture(url: &str) -> &'static Fixture {
             let ctl = dir.join(format!("controller{fmi}.fmu"));
             let plant = dir.join(format!("plant{fmi}.fmu"));
             mbmpc(&[
-                "fmu", "controller", "--model", model.to_str().unwrap(), "--config",
-                config().to_str().unwrap(), "--out", ctl.to_str().unwrap(), "--fmi", fmi,
-                "--library", lib.to_str().unwrap(),
+                "fmu",
+                "controller",
+                "--model",
+                model.to_str().unwrap(),
+                "--config",
+                config().to_str().unwrap(),
+                "--out",
+                ctl.to_str().unwrap(),
+                "--fmi",
+                fmi,
+                "--library",
+                lib.to_str().unwrap(),
             ]);
             mbmpc(&[
-                "fmu", "plant", "--config", config().to_str().unwrap(), "--out",
-                plant.to_str().unwrap(), "--fmi", fmi, "--library", lib.to_str().unwrap(),
+                "fmu",
+                "plant",
+                "--config",
+                config().to_str().unwrap(),
+                "--out",
+                plant.to_str().unwrap(),
+                "--fmi",
+                fmi,
+                "--library",
+                lib.to_str().unwrap(),
             ]);
         }
         Fixture { dir, model }
@@ -110,7 +128,14 @@ pub fn python_path() -> String {
 /// Runs `tests/fmu/fmpy_checks.py ARGS` and parses its JSON output.
 pub fn fmpy(args: &[&str], work: &Path) -> serde_json::Value {
     let script = repo().join("tests/fmu/fmpy_checks.py");
-    let stdout = work.join(format!("py-{}.out", args.join("-").replace('/', "_").chars().take(60).collect::<String>()));
+    let stdout = work.join(format!(
+        "py-{}.out",
+        args.join("-")
+            .replace('/', "_")
+            .chars()
+            .take(60)
+            .collect::<String>()
+    ));
     let stderr = stdout.with_extension("err");
     let mut child = Command::new("python3")
         .arg(&script)
@@ -121,14 +146,15 @@ pub fn fmpy(args: &[&str], work: &Path) -> serde_json::Value {
         .stderr(std::fs::File::create(&stderr).unwrap())
         .spawn()
         .expect("python3");
-    let status = match crate::common::wait_with_timeout(&mut child, Duration::from_secs(180)).unwrap() {
-        Some(s) => s,
-        None => {
-            let _ = child.kill();
-            let _ = child.wait();
-            panic!("fmpy_checks.py {args:?} timed out");
-        }
-    };
+    let status =
+        match crate::common::wait_with_timeout(&mut child, Duration::from_secs(180)).unwrap() {
+            Some(s) => s,
+            None => {
+                let _ = child.kill();
+                let _ = child.wait();
+                panic!("fmpy_checks.py {args:?} timed out");
+            }
+        };
     let out = std::fs::read_to_string(&stdout).unwrap_or_default();
     let err = std::fs::read_to_string(&stderr).unwrap_or_default();
     assert!(

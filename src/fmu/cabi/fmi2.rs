@@ -11,7 +11,8 @@ use mbmpc::fmu::vars::Value;
 use crate::{get_many, guard, real, set_many, slice, slice_mut, string, with, Handle};
 
 /// fmi2CallbackLogger: printf-style, variadic.
-type Logger = unsafe extern "C" fn(*mut c_void, *const c_char, c_int, *const c_char, *const c_char, ...);
+type Logger =
+    unsafe extern "C" fn(*mut c_void, *const c_char, c_int, *const c_char, *const c_char, ...);
 
 /// fmi2CallbackFunctions.
 #[repr(C)]
@@ -34,14 +35,25 @@ fn logger_of(name: &str, f: &CallbackFunctions) -> Option<LogFn> {
     let log = f.logger?;
     let env = SendPtr(f.component_environment);
     let name = CString::new(name.replace('\0', " ")).unwrap_or_default();
-    Some(Box::new(move |status: Status, category: &str, message: &str| {
-        // The message is a printf format: escape '%'.
-        let msg = CString::new(message.replace('%', "%%").replace('\0', " ")).unwrap_or_default();
-        let cat = CString::new(category).unwrap_or_default();
-        let env = &env;
-        // SAFETY: the master's logger, called with NUL-terminated strings and no varargs.
-        unsafe { log(env.0, name.as_ptr(), status as c_int, cat.as_ptr(), msg.as_ptr()) };
-    }))
+    Some(Box::new(
+        move |status: Status, category: &str, message: &str| {
+            // The message is a printf format: escape '%'.
+            let msg =
+                CString::new(message.replace('%', "%%").replace('\0', " ")).unwrap_or_default();
+            let cat = CString::new(category).unwrap_or_default();
+            let env = &env;
+            // SAFETY: the master's logger, called with NUL-terminated strings and no varargs.
+            unsafe {
+                log(
+                    env.0,
+                    name.as_ptr(),
+                    status as c_int,
+                    cat.as_ptr(),
+                    msg.as_ptr(),
+                )
+            };
+        },
+    ))
 }
 
 #[no_mangle]
@@ -72,7 +84,11 @@ pub unsafe extern "C" fn fmi2Instantiate(
         let logger = logger_of(&name, f);
         let fail = |logger: Option<LogFn>, why: &str| {
             if let Some(l) = logger {
-                l(Status::Error, "logStatusError", &format!("fmi2Instantiate: {why}"));
+                l(
+                    Status::Error,
+                    "logStatusError",
+                    &format!("fmi2Instantiate: {why}"),
+                );
             }
             std::ptr::null_mut()
         };
@@ -114,7 +130,10 @@ pub unsafe extern "C" fn fmi2SetDebugLogging(
         let Some(cats) = slice(categories, n) else {
             return h.inst.error("fmi2SetDebugLogging", "NULL categories");
         };
-        let cats: Vec<String> = cats.iter().map(|&p| string(p).unwrap_or_default()).collect();
+        let cats: Vec<String> = cats
+            .iter()
+            .map(|&p| string(p).unwrap_or_default())
+            .collect();
         h.inst
             .set_debug_logging("fmi2SetDebugLogging", logging_on == FMI2_TRUE, &cats)
     })
@@ -137,7 +156,8 @@ pub unsafe extern "C" fn fmi2SetupExperiment(
 #[no_mangle]
 pub unsafe extern "C" fn fmi2EnterInitializationMode(c: *mut c_void) -> c_int {
     with(c, "fmi2EnterInitializationMode", |h| {
-        h.inst.enter_initialization("fmi2EnterInitializationMode", None)
+        h.inst
+            .enter_initialization("fmi2EnterInitializationMode", None)
     })
 }
 
@@ -159,87 +179,176 @@ pub unsafe extern "C" fn fmi2Reset(c: *mut c_void) -> c_int {
 }
 
 #[no_mangle]
-pub unsafe extern "C" fn fmi2GetReal(c: *mut c_void, vr: *const u32, n: usize, v: *mut f64) -> c_int {
+pub unsafe extern "C" fn fmi2GetReal(
+    c: *mut c_void,
+    vr: *const u32,
+    n: usize,
+    v: *mut f64,
+) -> c_int {
     with(c, "fmi2GetReal", |h| {
-        get_many(h, "fmi2GetReal", slice(vr, n), slice_mut(v, n), Value::Real(0.0), real)
+        get_many(
+            h,
+            "fmi2GetReal",
+            slice(vr, n),
+            slice_mut(v, n),
+            Value::Real(0.0),
+            real,
+        )
     })
 }
 
 #[no_mangle]
-pub unsafe extern "C" fn fmi2GetInteger(c: *mut c_void, vr: *const u32, n: usize, v: *mut c_int) -> c_int {
+pub unsafe extern "C" fn fmi2GetInteger(
+    c: *mut c_void,
+    vr: *const u32,
+    n: usize,
+    v: *mut c_int,
+) -> c_int {
     with(c, "fmi2GetInteger", |h| {
-        get_many(h, "fmi2GetInteger", slice(vr, n), slice_mut(v, n), Value::Integer(0), crate::integer)
+        get_many(
+            h,
+            "fmi2GetInteger",
+            slice(vr, n),
+            slice_mut(v, n),
+            Value::Integer(0),
+            crate::integer,
+        )
     })
 }
 
 #[no_mangle]
-pub unsafe extern "C" fn fmi2GetBoolean(c: *mut c_void, vr: *const u32, n: usize, v: *mut c_int) -> c_int {
+pub unsafe extern "C" fn fmi2GetBoolean(
+    c: *mut c_void,
+    vr: *const u32,
+    n: usize,
+    v: *mut c_int,
+) -> c_int {
     with(c, "fmi2GetBoolean", |h| {
-        get_many(h, "fmi2GetBoolean", slice(vr, n), slice_mut(v, n), Value::Boolean(false), |v, _| {
-            matches!(v, Value::Boolean(true)) as c_int
+        get_many(
+            h,
+            "fmi2GetBoolean",
+            slice(vr, n),
+            slice_mut(v, n),
+            Value::Boolean(false),
+            |v, _| matches!(v, Value::Boolean(true)) as c_int,
+        )
+    })
+}
+
+#[no_mangle]
+pub unsafe extern "C" fn fmi2GetString(
+    c: *mut c_void,
+    vr: *const u32,
+    n: usize,
+    v: *mut *const c_char,
+) -> c_int {
+    with(c, "fmi2GetString", |h| {
+        get_many(
+            h,
+            "fmi2GetString",
+            slice(vr, n),
+            slice_mut(v, n),
+            Value::String(String::new()),
+            crate::c_string,
+        )
+    })
+}
+
+#[no_mangle]
+pub unsafe extern "C" fn fmi2SetReal(
+    c: *mut c_void,
+    vr: *const u32,
+    n: usize,
+    v: *const f64,
+) -> c_int {
+    with(c, "fmi2SetReal", |h| {
+        set_many(h, "fmi2SetReal", slice(vr, n), slice(v, n), |x| {
+            Some(Value::Real(*x))
         })
     })
 }
 
 #[no_mangle]
-pub unsafe extern "C" fn fmi2GetString(c: *mut c_void, vr: *const u32, n: usize, v: *mut *const c_char) -> c_int {
-    with(c, "fmi2GetString", |h| {
-        get_many(h, "fmi2GetString", slice(vr, n), slice_mut(v, n), Value::String(String::new()), crate::c_string)
-    })
-}
-
-#[no_mangle]
-pub unsafe extern "C" fn fmi2SetReal(c: *mut c_void, vr: *const u32, n: usize, v: *const f64) -> c_int {
-    with(c, "fmi2SetReal", |h| {
-        set_many(h, "fmi2SetReal", slice(vr, n), slice(v, n), |x| Some(Value::Real(*x)))
-    })
-}
-
-#[no_mangle]
-pub unsafe extern "C" fn fmi2SetInteger(c: *mut c_void, vr: *const u32, n: usize, v: *const c_int) -> c_int {
+pub unsafe extern "C" fn fmi2SetInteger(
+    c: *mut c_void,
+    vr: *const u32,
+    n: usize,
+    v: *const c_int,
+) -> c_int {
     with(c, "fmi2SetInteger", |h| {
-        set_many(h, "fmi2SetInteger", slice(vr, n), slice(v, n), |x| Some(Value::Integer(*x)))
+        set_many(h, "fmi2SetInteger", slice(vr, n), slice(v, n), |x| {
+            Some(Value::Integer(*x))
+        })
     })
 }
 
 #[no_mangle]
-pub unsafe extern "C" fn fmi2SetBoolean(c: *mut c_void, vr: *const u32, n: usize, v: *const c_int) -> c_int {
+pub unsafe extern "C" fn fmi2SetBoolean(
+    c: *mut c_void,
+    vr: *const u32,
+    n: usize,
+    v: *const c_int,
+) -> c_int {
     with(c, "fmi2SetBoolean", |h| {
-        set_many(h, "fmi2SetBoolean", slice(vr, n), slice(v, n), |x| Some(Value::Boolean(*x != 0)))
+        set_many(h, "fmi2SetBoolean", slice(vr, n), slice(v, n), |x| {
+            Some(Value::Boolean(*x != 0))
+        })
     })
 }
 
 #[no_mangle]
-pub unsafe extern "C" fn fmi2SetString(c: *mut c_void, vr: *const u32, n: usize, v: *const *const c_char) -> c_int {
+pub unsafe extern "C" fn fmi2SetString(
+    c: *mut c_void,
+    vr: *const u32,
+    n: usize,
+    v: *const *const c_char,
+) -> c_int {
     with(c, "fmi2SetString", |h| {
-        set_many(h, "fmi2SetString", slice(vr, n), slice(v, n), |p| crate::value_string(p))
+        set_many(h, "fmi2SetString", slice(vr, n), slice(v, n), |p| {
+            crate::value_string(p)
+        })
     })
 }
 
 #[no_mangle]
 pub unsafe extern "C" fn fmi2GetFMUstate(c: *mut c_void, state: *mut *mut c_void) -> c_int {
-    with(c, "fmi2GetFMUstate", |h| crate::get_state(h, "fmi2GetFMUstate", state))
+    with(c, "fmi2GetFMUstate", |h| {
+        crate::get_state(h, "fmi2GetFMUstate", state)
+    })
 }
 
 #[no_mangle]
 pub unsafe extern "C" fn fmi2SetFMUstate(c: *mut c_void, state: *mut c_void) -> c_int {
-    with(c, "fmi2SetFMUstate", |h| crate::set_state(h, "fmi2SetFMUstate", state))
+    with(c, "fmi2SetFMUstate", |h| {
+        crate::set_state(h, "fmi2SetFMUstate", state)
+    })
 }
 
 #[no_mangle]
 pub unsafe extern "C" fn fmi2FreeFMUstate(c: *mut c_void, state: *mut *mut c_void) -> c_int {
-    with(c, "fmi2FreeFMUstate", |h| crate::free_state(h, "fmi2FreeFMUstate", state))
+    with(c, "fmi2FreeFMUstate", |h| {
+        crate::free_state(h, "fmi2FreeFMUstate", state)
+    })
 }
 
 #[no_mangle]
-pub unsafe extern "C" fn fmi2SerializedFMUstateSize(c: *mut c_void, state: *mut c_void, size: *mut usize) -> c_int {
+pub unsafe extern "C" fn fmi2SerializedFMUstateSize(
+    c: *mut c_void,
+    state: *mut c_void,
+    size: *mut usize,
+) -> c_int {
     with(c, "fmi2SerializedFMUstateSize", |h| {
         crate::state_size(h, "fmi2SerializedFMUstateSize", state, size)
     })
 }
 
 #[no_mangle]
-pub unsafe extern "C" fn fmi2SerializeFMUstate(c: *mut c_void, state: *mut c_void, buf: *mut u8, size: usize) -> c_int {
+pub unsafe extern "C" fn fmi2SerializeFMUstate(
+    c: *mut c_void,
+    state: *mut c_void,
+    buf: *mut u8,
+    size: usize,
+) -> c_int {
     with(c, "fmi2SerializeFMUstate", |h| {
         crate::serialize(h, "fmi2SerializeFMUstate", state, buf, size)
     })
@@ -293,7 +402,12 @@ pub unsafe extern "C" fn fmi2GetRealOutputDerivatives(
 }
 
 #[no_mangle]
-pub unsafe extern "C" fn fmi2DoStep(c: *mut c_void, t: f64, h_step: f64, _no_set_prior: c_int) -> c_int {
+pub unsafe extern "C" fn fmi2DoStep(
+    c: *mut c_void,
+    t: f64,
+    h_step: f64,
+    _no_set_prior: c_int,
+) -> c_int {
     with(c, "fmi2DoStep", |h| h.inst.do_step("fmi2DoStep", t, h_step))
 }
 
@@ -328,12 +442,20 @@ pub unsafe extern "C" fn fmi2GetRealStatus(c: *mut c_void, kind: c_int, value: *
 }
 
 #[no_mangle]
-pub unsafe extern "C" fn fmi2GetIntegerStatus(c: *mut c_void, _kind: c_int, _value: *mut c_int) -> c_int {
+pub unsafe extern "C" fn fmi2GetIntegerStatus(
+    c: *mut c_void,
+    _kind: c_int,
+    _value: *mut c_int,
+) -> c_int {
     with(c, "fmi2GetIntegerStatus", |_| Status::Discard)
 }
 
 #[no_mangle]
-pub unsafe extern "C" fn fmi2GetBooleanStatus(c: *mut c_void, kind: c_int, value: *mut c_int) -> c_int {
+pub unsafe extern "C" fn fmi2GetBooleanStatus(
+    c: *mut c_void,
+    kind: c_int,
+    value: *mut c_int,
+) -> c_int {
     with(c, "fmi2GetBooleanStatus", |_| {
         if kind != TERMINATED || value.is_null() {
             return Status::Discard;
@@ -344,6 +466,10 @@ pub unsafe extern "C" fn fmi2GetBooleanStatus(c: *mut c_void, kind: c_int, value
 }
 
 #[no_mangle]
-pub unsafe extern "C" fn fmi2GetStringStatus(c: *mut c_void, _kind: c_int, _value: *mut *const c_char) -> c_int {
+pub unsafe extern "C" fn fmi2GetStringStatus(
+    c: *mut c_void,
+    _kind: c_int,
+    _value: *mut *const c_char,
+) -> c_int {
     with(c, "fmi2GetStringStatus", |_| Status::Discard)
 }

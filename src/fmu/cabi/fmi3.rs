@@ -21,13 +21,15 @@ unsafe impl Send for SendPtr {}
 fn logger_of(env: *mut c_void, log: Option<LogMessage>) -> Option<LogFn> {
     let log = log?;
     let env = SendPtr(env);
-    Some(Box::new(move |status: Status, category: &str, message: &str| {
-        let msg = CString::new(message.replace('\0', " ")).unwrap_or_default();
-        let cat = CString::new(category).unwrap_or_default();
-        let env = &env;
-        // SAFETY: the master's callback with NUL-terminated strings.
-        unsafe { log(env.0, status as c_int, cat.as_ptr(), msg.as_ptr()) };
-    }))
+    Some(Box::new(
+        move |status: Status, category: &str, message: &str| {
+            let msg = CString::new(message.replace('\0', " ")).unwrap_or_default();
+            let cat = CString::new(category).unwrap_or_default();
+            let env = &env;
+            // SAFETY: the master's callback with NUL-terminated strings.
+            unsafe { log(env.0, status as c_int, cat.as_ptr(), msg.as_ptr()) };
+        },
+    ))
 }
 
 #[no_mangle]
@@ -46,8 +48,12 @@ pub unsafe extern "C" fn fmi3SetDebugLogging(
         let Some(cats) = slice(categories, n) else {
             return h.inst.error("fmi3SetDebugLogging", "NULL categories");
         };
-        let cats: Vec<String> = cats.iter().map(|&p| string(p).unwrap_or_default()).collect();
-        h.inst.set_debug_logging("fmi3SetDebugLogging", logging_on, &cats)
+        let cats: Vec<String> = cats
+            .iter()
+            .map(|&p| string(p).unwrap_or_default())
+            .collect();
+        h.inst
+            .set_debug_logging("fmi3SetDebugLogging", logging_on, &cats)
     })
 }
 
@@ -69,7 +75,12 @@ pub unsafe extern "C" fn fmi3InstantiateModelExchange(
     log: Option<LogMessage>,
 ) -> *mut c_void {
     guard(std::ptr::null_mut(), || {
-        refuse(env, log, "fmi3InstantiateModelExchange", "this FMU supports Co-Simulation only")
+        refuse(
+            env,
+            log,
+            "fmi3InstantiateModelExchange",
+            "this FMU supports Co-Simulation only",
+        )
     })
 }
 
@@ -87,7 +98,12 @@ pub unsafe extern "C" fn fmi3InstantiateScheduledExecution(
     _unlock: *const c_void,
 ) -> *mut c_void {
     guard(std::ptr::null_mut(), || {
-        refuse(env, log, "fmi3InstantiateScheduledExecution", "this FMU supports Co-Simulation only")
+        refuse(
+            env,
+            log,
+            "fmi3InstantiateScheduledExecution",
+            "this FMU supports Co-Simulation only",
+        )
     })
 }
 
@@ -112,7 +128,12 @@ pub unsafe extern "C" fn fmi3InstantiateCoSimulation(
             return refuse(env, log, F, "instanceName is NULL");
         };
         if event_mode_used {
-            return refuse(env, log, F, "this FMU has no event mode (hasEventMode=false)");
+            return refuse(
+                env,
+                log,
+                F,
+                "this FMU has no event mode (hasEventMode=false)",
+            );
         }
         let token = string(token);
         // A NULL resourcePath is allowed: the resources beside this library are used.
@@ -174,25 +195,62 @@ pub unsafe extern "C" fn fmi3Reset(c: *mut c_void) -> c_int {
 }
 
 #[no_mangle]
-pub unsafe extern "C" fn fmi3GetFloat64(c: *mut c_void, vr: *const u32, nvr: usize, v: *mut f64, n: usize) -> c_int {
+pub unsafe extern "C" fn fmi3GetFloat64(
+    c: *mut c_void,
+    vr: *const u32,
+    nvr: usize,
+    v: *mut f64,
+    n: usize,
+) -> c_int {
     with(c, "fmi3GetFloat64", |h| {
-        get_many(h, "fmi3GetFloat64", slice(vr, nvr), slice_mut(v, n), Value::Real(0.0), real)
+        get_many(
+            h,
+            "fmi3GetFloat64",
+            slice(vr, nvr),
+            slice_mut(v, n),
+            Value::Real(0.0),
+            real,
+        )
     })
 }
 
 #[no_mangle]
-pub unsafe extern "C" fn fmi3GetInt32(c: *mut c_void, vr: *const u32, nvr: usize, v: *mut i32, n: usize) -> c_int {
+pub unsafe extern "C" fn fmi3GetInt32(
+    c: *mut c_void,
+    vr: *const u32,
+    nvr: usize,
+    v: *mut i32,
+    n: usize,
+) -> c_int {
     with(c, "fmi3GetInt32", |h| {
-        get_many(h, "fmi3GetInt32", slice(vr, nvr), slice_mut(v, n), Value::Integer(0), crate::integer)
+        get_many(
+            h,
+            "fmi3GetInt32",
+            slice(vr, nvr),
+            slice_mut(v, n),
+            Value::Integer(0),
+            crate::integer,
+        )
     })
 }
 
 #[no_mangle]
-pub unsafe extern "C" fn fmi3GetBoolean(c: *mut c_void, vr: *const u32, nvr: usize, v: *mut bool, n: usize) -> c_int {
+pub unsafe extern "C" fn fmi3GetBoolean(
+    c: *mut c_void,
+    vr: *const u32,
+    nvr: usize,
+    v: *mut bool,
+    n: usize,
+) -> c_int {
     with(c, "fmi3GetBoolean", |h| {
-        get_many(h, "fmi3GetBoolean", slice(vr, nvr), slice_mut(v, n), Value::Boolean(false), |v, _| {
-            matches!(v, Value::Boolean(true))
-        })
+        get_many(
+            h,
+            "fmi3GetBoolean",
+            slice(vr, nvr),
+            slice_mut(v, n),
+            Value::Boolean(false),
+            |v, _| matches!(v, Value::Boolean(true)),
+        )
     })
 }
 
@@ -205,28 +263,59 @@ pub unsafe extern "C" fn fmi3GetString(
     n: usize,
 ) -> c_int {
     with(c, "fmi3GetString", |h| {
-        get_many(h, "fmi3GetString", slice(vr, nvr), slice_mut(v, n), Value::String(String::new()), crate::c_string)
+        get_many(
+            h,
+            "fmi3GetString",
+            slice(vr, nvr),
+            slice_mut(v, n),
+            Value::String(String::new()),
+            crate::c_string,
+        )
     })
 }
 
 #[no_mangle]
-pub unsafe extern "C" fn fmi3SetFloat64(c: *mut c_void, vr: *const u32, nvr: usize, v: *const f64, n: usize) -> c_int {
+pub unsafe extern "C" fn fmi3SetFloat64(
+    c: *mut c_void,
+    vr: *const u32,
+    nvr: usize,
+    v: *const f64,
+    n: usize,
+) -> c_int {
     with(c, "fmi3SetFloat64", |h| {
-        set_many(h, "fmi3SetFloat64", slice(vr, nvr), slice(v, n), |x| Some(Value::Real(*x)))
+        set_many(h, "fmi3SetFloat64", slice(vr, nvr), slice(v, n), |x| {
+            Some(Value::Real(*x))
+        })
     })
 }
 
 #[no_mangle]
-pub unsafe extern "C" fn fmi3SetInt32(c: *mut c_void, vr: *const u32, nvr: usize, v: *const i32, n: usize) -> c_int {
+pub unsafe extern "C" fn fmi3SetInt32(
+    c: *mut c_void,
+    vr: *const u32,
+    nvr: usize,
+    v: *const i32,
+    n: usize,
+) -> c_int {
     with(c, "fmi3SetInt32", |h| {
-        set_many(h, "fmi3SetInt32", slice(vr, nvr), slice(v, n), |x| Some(Value::Integer(*x)))
+        set_many(h, "fmi3SetInt32", slice(vr, nvr), slice(v, n), |x| {
+            Some(Value::Integer(*x))
+        })
     })
 }
 
 #[no_mangle]
-pub unsafe extern "C" fn fmi3SetBoolean(c: *mut c_void, vr: *const u32, nvr: usize, v: *const bool, n: usize) -> c_int {
+pub unsafe extern "C" fn fmi3SetBoolean(
+    c: *mut c_void,
+    vr: *const u32,
+    nvr: usize,
+    v: *const bool,
+    n: usize,
+) -> c_int {
     with(c, "fmi3SetBoolean", |h| {
-        set_many(h, "fmi3SetBoolean", slice(vr, nvr), slice(v, n), |x| Some(Value::Boolean(*x)))
+        set_many(h, "fmi3SetBoolean", slice(vr, nvr), slice(v, n), |x| {
+            Some(Value::Boolean(*x))
+        })
     })
 }
 
@@ -239,34 +328,51 @@ pub unsafe extern "C" fn fmi3SetString(
     n: usize,
 ) -> c_int {
     with(c, "fmi3SetString", |h| {
-        set_many(h, "fmi3SetString", slice(vr, nvr), slice(v, n), |p| crate::value_string(p))
+        set_many(h, "fmi3SetString", slice(vr, nvr), slice(v, n), |p| {
+            crate::value_string(p)
+        })
     })
 }
 
 #[no_mangle]
 pub unsafe extern "C" fn fmi3GetFMUState(c: *mut c_void, state: *mut *mut c_void) -> c_int {
-    with(c, "fmi3GetFMUState", |h| crate::get_state(h, "fmi3GetFMUState", state))
+    with(c, "fmi3GetFMUState", |h| {
+        crate::get_state(h, "fmi3GetFMUState", state)
+    })
 }
 
 #[no_mangle]
 pub unsafe extern "C" fn fmi3SetFMUState(c: *mut c_void, state: *mut c_void) -> c_int {
-    with(c, "fmi3SetFMUState", |h| crate::set_state(h, "fmi3SetFMUState", state))
+    with(c, "fmi3SetFMUState", |h| {
+        crate::set_state(h, "fmi3SetFMUState", state)
+    })
 }
 
 #[no_mangle]
 pub unsafe extern "C" fn fmi3FreeFMUState(c: *mut c_void, state: *mut *mut c_void) -> c_int {
-    with(c, "fmi3FreeFMUState", |h| crate::free_state(h, "fmi3FreeFMUState", state))
+    with(c, "fmi3FreeFMUState", |h| {
+        crate::free_state(h, "fmi3FreeFMUState", state)
+    })
 }
 
 #[no_mangle]
-pub unsafe extern "C" fn fmi3SerializedFMUStateSize(c: *mut c_void, state: *mut c_void, size: *mut usize) -> c_int {
+pub unsafe extern "C" fn fmi3SerializedFMUStateSize(
+    c: *mut c_void,
+    state: *mut c_void,
+    size: *mut usize,
+) -> c_int {
     with(c, "fmi3SerializedFMUStateSize", |h| {
         crate::state_size(h, "fmi3SerializedFMUStateSize", state, size)
     })
 }
 
 #[no_mangle]
-pub unsafe extern "C" fn fmi3SerializeFMUState(c: *mut c_void, state: *mut c_void, buf: *mut u8, size: usize) -> c_int {
+pub unsafe extern "C" fn fmi3SerializeFMUState(
+    c: *mut c_void,
+    state: *mut c_void,
+    buf: *mut u8,
+    size: usize,
+) -> c_int {
     with(c, "fmi3SerializeFMUState", |h| {
         crate::serialize(h, "fmi3SerializeFMUState", state, buf, size)
     })

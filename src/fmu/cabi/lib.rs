@@ -36,7 +36,10 @@ pub(crate) struct Handle {
 static LIVE: Mutex<Option<HashSet<usize>>> = Mutex::new(None);
 static STATES: Mutex<Option<HashSet<usize>>> = Mutex::new(None);
 
-fn registry(m: &Mutex<Option<HashSet<usize>>>, f: impl FnOnce(&mut HashSet<usize>) -> bool) -> bool {
+fn registry(
+    m: &Mutex<Option<HashSet<usize>>>,
+    f: impl FnOnce(&mut HashSet<usize>) -> bool,
+) -> bool {
     let mut g = m.lock().unwrap_or_else(|e| e.into_inner());
     f(g.get_or_insert_with(HashSet::new))
 }
@@ -132,7 +135,10 @@ pub(crate) fn get_many<T>(
         return h.inst.error(func, "NULL array");
     };
     if vrs.len() != out.len() {
-        return h.inst.error(func, "every variable is a scalar: nValues must equal nValueReferences");
+        return h.inst.error(
+            func,
+            "every variable is a scalar: nValues must equal nValueReferences",
+        );
     }
     if vrs.is_empty() {
         return Status::Ok;
@@ -163,11 +169,16 @@ pub(crate) fn set_many<T>(
         return h.inst.error(func, "NULL array");
     };
     if vrs.len() != vals.len() {
-        return h.inst.error(func, "every variable is a scalar: nValues must equal nValueReferences");
+        return h.inst.error(
+            func,
+            "every variable is a scalar: nValues must equal nValueReferences",
+        );
     }
     for (&vr, v) in vrs.iter().zip(vals) {
         let Some(v) = conv(v) else {
-            return h.inst.error(func, &format!("bad value for value reference {vr}"));
+            return h
+                .inst
+                .error(func, &format!("bad value for value reference {vr}"));
         };
         let s = h.inst.set(func, vr, v);
         if s != Status::Ok {
@@ -282,18 +293,31 @@ pub(crate) fn free_state(h: &mut Handle, func: &str, state: *mut *mut c_void) ->
     Status::Ok
 }
 
-pub(crate) fn state_size(h: &mut Handle, func: &str, state: *mut c_void, size: *mut usize) -> Status {
+pub(crate) fn state_size(
+    h: &mut Handle,
+    func: &str,
+    state: *mut c_void,
+    size: *mut usize,
+) -> Status {
     match (state_ref(state), size.is_null()) {
         (Some(s), false) => {
             // SAFETY: checked non-NULL.
             unsafe { *size = s.to_bytes().len() };
             Status::Ok
         }
-        _ => h.inst.error(func, "not an FMU state of this FMU, or NULL size"),
+        _ => h
+            .inst
+            .error(func, "not an FMU state of this FMU, or NULL size"),
     }
 }
 
-pub(crate) fn serialize(h: &mut Handle, func: &str, state: *mut c_void, buf: *mut u8, size: usize) -> Status {
+pub(crate) fn serialize(
+    h: &mut Handle,
+    func: &str,
+    state: *mut c_void,
+    buf: *mut u8,
+    size: usize,
+) -> Status {
     let Some(s) = state_ref(state) else {
         return h.inst.error(func, "not an FMU state of this FMU");
     };
@@ -304,11 +328,20 @@ pub(crate) fn serialize(h: &mut Handle, func: &str, state: *mut c_void, buf: *mu
             out[..bytes.len()].copy_from_slice(&bytes);
             Status::Ok
         }
-        _ => h.inst.error(func, &format!("buffer of {size} bytes, the state needs {}", bytes.len())),
+        _ => h.inst.error(
+            func,
+            &format!("buffer of {size} bytes, the state needs {}", bytes.len()),
+        ),
     }
 }
 
-pub(crate) fn deserialize(h: &mut Handle, func: &str, buf: *const u8, size: usize, state: *mut *mut c_void) -> Status {
+pub(crate) fn deserialize(
+    h: &mut Handle,
+    func: &str,
+    buf: *const u8,
+    size: usize,
+    state: *mut *mut c_void,
+) -> Status {
     if state.is_null() {
         return h.inst.error(func, "NULL FMUstate pointer");
     }
