@@ -530,8 +530,16 @@ impl Instance {
         if !fits {
             return self.error(func, "the state belongs to another FMU");
         }
-        if self.dirty {
-            // The slave must exist (built from the saved parameters) before its state.
+        let params_differ =
+            self.vars
+                .iter()
+                .zip(&saved.values)
+                .zip(&self.values)
+                .any(|((var, saved), current)| {
+                    var.causality == Causality::Parameter && saved != current
+                });
+        if self.dirty || params_differ {
+            // The slave must exist, built from the saved parameters, before its state.
             self.values = saved.values.clone();
             if let Err(why) = self.slave.initialize(&mut self.values, saved.start_time) {
                 return self.error(func, &why);

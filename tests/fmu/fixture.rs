@@ -55,6 +55,28 @@ pub fn library() -> PathBuf {
          `cargo build --example mbmpc_fmu` first",
         lib.display()
     );
+    // Stale when the library crate was rebuilt after it (e.g. `cargo test --test X`
+    // rebuilds the lib but not the examples).
+    let deps = exe.parent().unwrap().join("deps");
+    let newest_rlib = std::fs::read_dir(&deps)
+        .into_iter()
+        .flatten()
+        .flatten()
+        .filter(|e| {
+            let n = e.file_name().to_string_lossy().into_owned();
+            n.starts_with("libmbmpc-") && n.ends_with(".rlib")
+        })
+        .filter_map(|e| e.metadata().ok()?.modified().ok())
+        .max();
+    let built = std::fs::metadata(&lib).and_then(|m| m.modified()).ok();
+    if let (Some(rlib), Some(built)) = (newest_rlib, built) {
+        assert!(
+            built >= rlib,
+            "{} is older than the mbmpc library: run `cargo build --example mbmpc_fmu` \
+             (or the whole `cargo test`)",
+            lib.display()
+        );
+    }
     lib
 }
 

@@ -310,6 +310,32 @@ def null_resource(args):
     print(json.dumps({"instantiated": ok, "log": LOG}))
 
 
+def bench(args):
+    """Wall-clock cost of one doStep at the control period (FMPy's ctypes call included)."""
+    import time
+    f = Fmu(args.fmu, "bench")
+    period = float(f.md.defaultExperiment.stepSize)
+    ins = names(f.md, "input")
+    f.instantiate()
+    f.init({})
+    t = 0.0
+    for _ in range(20):  # warm-up
+        f.put(ins, [0.01] * len(ins))
+        f.step(t, period)
+        t += period
+    started = time.perf_counter()
+    for _ in range(args.n):
+        f.put(ins, [0.01] * len(ins))
+        f.step(t, period)
+        t += period
+    per = (time.perf_counter() - started) / args.n
+    out = {"fmu": args.fmu, "steps": args.n, "us_per_doStep": per * 1e6}
+    if "compute_time" in f.vr:
+        out["planner_us"] = f.get(["compute_time"])[0] * 1e6
+    f.free()
+    print(json.dumps(out))
+
+
 def main():
     p = argparse.ArgumentParser()
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -343,6 +369,10 @@ def main():
     n = sub.add_parser("null-resource")
     n.add_argument("fmu")
     n.set_defaults(fn=null_resource)
+    b = sub.add_parser("bench")
+    b.add_argument("fmu")
+    b.add_argument("--n", type=int, default=2000)
+    b.set_defaults(fn=bench)
     a = p.parse_args()
     a.fn(a)
 
