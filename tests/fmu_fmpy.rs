@@ -194,3 +194,23 @@ fn fmi3_null_resource_path_uses_the_resources_beside_the_library() {
         assert_eq!(r["instantiated"], serde_json::json!(true), "{kind}: {r}");
     }
 }
+
+/// FMPy's SSP support (FMI 2.0) connects the two FMUs by name from an SSD; its master is
+/// Jacobi (each action reaches the plant one control period late) and the pole still
+/// stays up for 100 steps.
+#[test]
+fn ssp_of_plant_and_controller_balances_under_simulate_ssp() {
+    let f = fx();
+    let r = fmpy(
+        &[
+            "ssp",
+            s(&f.fmu("plant", 2)),
+            s(&f.fmu("controller", 2)),
+            "--steps",
+            "100",
+        ],
+        &f.dir,
+    );
+    assert_eq!(r["steps"], serde_json::json!(100), "{r}");
+    assert_eq!(r["balanced"], serde_json::json!(true), "{r}");
+}

@@ -323,17 +323,79 @@ def bench(args):
         f.put(ins, [0.01] * len(ins))
         f.step(t, period)
         t += period
+    in_step = 0.0
     started = time.perf_counter()
     for _ in range(args.n):
         f.put(ins, [0.01] * len(ins))
+        t0 = time.perf_counter()
         f.step(t, period)
+        in_step += time.perf_counter() - t0
         t += period
     per = (time.perf_counter() - started) / args.n
-    out = {"fmu": args.fmu, "steps": args.n, "us_per_doStep": per * 1e6}
+    # The cost of a call through FMPy's ctypes wrapper that does nothing in the FMU.
+    t0 = time.perf_counter()
+    for _ in range(args.n):
+        f.get(["time"])
+    call = (time.perf_counter() - t0) / args.n
+    out = {"fmu": args.fmu, "steps": args.n, "us_per_doStep": in_step / args.n * 1e6,
+           "us_per_set_and_doStep": per * 1e6, "us_per_getReal_call": call * 1e6}
     if "compute_time" in f.vr:
         out["planner_us"] = f.get(["compute_time"])[0] * 1e6
     f.free()
     print(json.dumps(out))
+
+
+SSD = """<?xml version="1.0" encoding="UTF-8"?>
+<ssd:SystemStructureDescription xmlns:ssc="http://ssp-standard.org/SSP1/SystemStructureCommon"
+    xmlns:ssd="http://ssp-standard.org/SSP1/SystemStructureDescription" version="1.0" name="cartpole">
+  <ssd:System name="loop">
+    <ssd:Elements>
+      <ssd:Component name="plant" source="resources/plant.fmu" type="application/x-fmu-sharedlibrary">
+        <ssd:Connectors>
+{plant}
+        </ssd:Connectors>
+      </ssd:Component>
+      <ssd:Component name="controller" source="resources/controller.fmu" type="application/x-fmu-sharedlibrary">
+        <ssd:Connectors>
+{ctl}
+        </ssd:Connectors>
+      </ssd:Component>
+    </ssd:Elements>
+    <ssd:Connections>
+{conns}
+    </ssd:Connections>
+  </ssd:System>
+</ssd:SystemStructureDescription>
+"""
+
+
+def ssp(args):
+    """The same loop as an SSP under FMPy's simulate_ssp (FMI 2.0; Jacobi: every component
+    steps on the outputs of the previous step, so the plant applies each action one
+    control period late)."""
+    import zipfile
+    from fmpy.ssp.simulation import simulate_ssp
+    md = read_model_description(args.plant)
+    xs = names(md, "output")
+    us = names(md, "input")
+    conn = lambda n, kind: '          <ssd:Connector name="%s" kind="%s"><ssc:Real/></ssd:Connector>' % (n, kind)
+    plant = "\n".join([conn(u, "input") for u in us] + [conn(x, "output") for x in xs])
+    ctl = "\n".join([conn(x, "input") for x in xs] + [conn(u, "output") for u in us])
+    line = '      <ssd:Connection startElement="%s" startConnector="%s" endElement="%s" endConnector="%s"/>'
+    conns = "\n".join([line % ("plant", x, "controller", x) for x in xs] +
+                      [line % ("controller", u, "plant", u) for u in us])
+    path = os.path.join(tempfile.mkdtemp(), "cartpole.ssp")
+    with zipfile.ZipFile(path, "w") as z:
+        z.writestr("SystemStructure.ssd", SSD.format(plant=plant, ctl=ctl, conns=conns))
+        z.write(args.plant, "resources/plant.fmu")
+        z.write(args.controller, "resources/controller.fmu")
+    period = float(md.defaultExperiment.stepSize)
+    res = simulate_ssp(path, stop_time=args.steps * period - 1e-9, step_size=period)
+    key = [n for n in res.dtype.names if n.endswith("plant.q_hinge")][0]
+    theta = [float(v) for v in res[key]]
+    shutil.rmtree(os.path.dirname(path), ignore_errors=True)
+    print(json.dumps({"steps": len(theta), "max_abs_theta": max(abs(v) for v in theta),
+                      "balanced": all(abs(v) <= 0.2 for v in theta)}))
 
 
 def main():
@@ -373,6 +435,11 @@ def main():
     b.add_argument("fmu")
     b.add_argument("--n", type=int, default=2000)
     b.set_defaults(fn=bench)
+    q = sub.add_parser("ssp")
+    q.add_argument("plant")
+    q.add_argument("controller")
+    q.add_argument("--steps", type=int, default=100)
+    q.set_defaults(fn=ssp)
     a = p.parse_args()
     a.fn(a)
 
