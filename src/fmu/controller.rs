@@ -8,9 +8,16 @@
 //! step shorter than T holds the action; a step that is not a multiple of T replans at the
 //! ticks inside it; a step of several periods replans several times on the same input
 //! (a closed loop should use h = T).
+//!
+//! With the `lcm_url` parameter set (default empty: off), every replanning is mirrored on
+//! LCM as a `robot_state_t` (the inputs) on `MBMPC_FMU_STATE` and a `robot_command_t`
+//! (the outputs) on `MBMPC_FMU_COMMAND`, so that lcm-spy can watch an FMI co-simulation.
+//! A thread of its own publishes; the step hands it the messages through a bounded queue
+//! and never waits (a full queue drops the pair and counts it).
 
 use std::path::{Path, PathBuf};
-use std::time::Instant;
+use std::sync::mpsc::{sync_channel, SyncSender, TrySendError};
+use std::time::{Duration, Instant};
 
 use serde::Deserialize;
 
@@ -19,6 +26,7 @@ use super::vars::{Causality, Value, VarList, Variability};
 use super::FmuError;
 use crate::config::{Config, PolicyKind};
 use crate::controller::Controller;
+use crate::msg::{robot_command_t, robot_state_t};
 use crate::planner::PlannerConfig;
 
 /// The value references of the controller FMU.
@@ -33,6 +41,57 @@ pub struct Layout {
     pub horizon: u32,
     pub iterations: u32,
     pub seed: u32,
+    pub lcm_url: u32,
+}
+
+/// The channels of the LCM mirror (not the experiment's: a running `mbmpc sim` must not
+/// take the mirrored commands for its own).
+pub const MIRROR_STATE: &str = "MBMPC_FMU_STATE";
+pub const MIRROR_COMMAND: &str = "MBMPC_FMU_COMMAND";
+
+/// Publishes mirrored messages from a thread of its own.
+struct Mirror {
+    tx: SyncSender<(robot_state_t, robot_command_t)>,
+    dropped: u64,
+}
+
+impl Mirror {
+    fn start(url: &str) -> Result<Mirror, String> {
+        crate::lcm::transport::validate_url(url).map_err(|e| format!("lcm_url: {e}"))?;
+        let (tx, rx) = sync_channel::<(robot_state_t, robot_command_t)>(256);
+        let (ready_tx, ready_rx) = sync_channel::<Result<(), String>>(1);
+        let url = url.to_string();
+        std::thread::Builder::new()
+            .name("fmu-lcm-mirror".into())
+            .spawn(move || {
+                let lcm = match crate::lcm::transport::Lcm::new(Some(&url)) {
+                    Ok(l) => l,
+                    Err(e) => {
+                        let _ = ready_tx.send(Err(format!("lcm_url {url}: {e}")));
+                        return;
+                    }
+                };
+                let _ = ready_tx.send(Ok(()));
+                // Ends when the slave (the sender) is dropped.
+                while let Ok((st, cmd)) = rx.recv() {
+                    let _ = lcm.publish(MIRROR_STATE, &st);
+                    let _ = lcm.publish(MIRROR_COMMAND, &cmd);
+                }
+            })
+            .map_err(|e| format!("cannot start the LCM mirror: {e}"))?;
+        match ready_rx.recv_timeout(Duration::from_secs(5)) {
+            Ok(Ok(())) => Ok(Mirror { tx, dropped: 0 }),
+            Ok(Err(e)) => Err(e),
+            Err(_) => Err("the LCM mirror did not start".into()),
+        }
+    }
+
+    fn send(&mut self, st: robot_state_t, cmd: robot_command_t) {
+        match self.tx.try_send((st, cmd)) {
+            Ok(()) => {}
+            Err(TrySendError::Full(_)) | Err(TrySendError::Disconnected(_)) => self.dropped += 1,
+        }
+    }
 }
 
 fn planner_numbers(p: &PlannerConfig) -> (&'static str, usize, usize, usize) {
@@ -129,6 +188,13 @@ pub fn variables(config: &Config) -> (VarList, Layout) {
         Value::Integer(0),
         "episode seed of the exploration and planner streams (as episode_control_t.seed)",
     );
+    let lcm_url = l.add(
+        "lcm_url",
+        Causality::Parameter,
+        Variability::Fixed,
+        Value::String(String::new()),
+        "mirror inputs and outputs on LCM at this URL (empty: off), channels MBMPC_FMU_STATE / MBMPC_FMU_COMMAND",
+    );
     l.add(
         "control_period",
         Causality::Local,
@@ -146,6 +212,7 @@ pub fn variables(config: &Config) -> (VarList, Layout) {
         horizon,
         iterations,
         seed,
+        lcm_url,
     };
     (l, layout)
 }
@@ -162,6 +229,9 @@ pub struct ControllerSlave {
     start: f64,
     tick: u64,
     x: Vec<f64>,
+    joints: usize,
+    points: usize,
+    mirror: Option<Mirror>,
 }
 
 fn int(values: &[Value], vr: u32) -> i64 {
@@ -197,6 +267,9 @@ impl ControllerSlave {
                 start: 0.0,
                 tick: 0,
                 x: vec![0.0; cfg.state_dim()],
+                joints: cfg.plant.joints.len(),
+                points: cfg.plant.points.len(),
+                mirror: None,
             },
             vars,
         ))
@@ -249,6 +322,51 @@ impl ControllerSlave {
     }
 }
 
+/// The LCM messages of one replanning: the state it saw, the command it gave.
+fn mirror_messages(
+    x: &[f64],
+    joints: usize,
+    points: usize,
+    seq: i64,
+    t: f64,
+    a: &crate::controller::Action,
+    secs: f64,
+) -> (robot_state_t, robot_command_t) {
+    let at = |i: usize| x.get(i).copied().unwrap_or(0.0);
+    let p0 = 2 * joints;
+    let v0 = p0 + 3 * points;
+    let utime = (t * 1e6).round() as i64;
+    let st = robot_state_t {
+        utime,
+        seq,
+        num_joints: joints as i32,
+        joint_position: (0..joints).map(at).collect(),
+        joint_velocity: (joints..2 * joints).map(at).collect(),
+        joint_torque_measured: vec![0.0; joints],
+        num_points: points as i32,
+        point_position: (0..points)
+            .map(|k| [at(p0 + 3 * k), at(p0 + 3 * k + 1), at(p0 + 3 * k + 2)])
+            .collect(),
+        point_velocity: (0..points)
+            .map(|k| [at(v0 + 3 * k), at(v0 + 3 * k + 1), at(v0 + 3 * k + 2)])
+            .collect(),
+        status: robot_state_t::STATUS_RUNNING,
+        command_seq: seq - 1,
+        ..Default::default()
+    };
+    let cmd = robot_command_t {
+        utime,
+        seq,
+        num_joints: a.u.len() as i32,
+        joint_torque: a.u.clone(),
+        policy: a.policy,
+        compute_us: (secs * 1e6) as i64,
+        predicted_cost: a.predicted_cost,
+        ..Default::default()
+    };
+    (st, cmd)
+}
+
 /// Deserialises and checks a config whose MJCF lies in `resources`.
 pub(crate) fn config_from(
     v: &toml::Value,
@@ -271,6 +389,10 @@ impl Slave for ControllerSlave {
             .map_err(|e| format!("model {}: {e}", self.model_path.display()))?;
         c.begin_episode(PolicyKind::Mpc, int(values, self.layout.seed) as u64);
         self.controller = Some(c);
+        self.mirror = match values.get(self.layout.lcm_url as usize) {
+            Some(Value::String(url)) if !url.is_empty() => Some(Mirror::start(url)?),
+            _ => None,
+        };
         self.start = start_time;
         self.tick = 0;
         for &vr in self
@@ -304,6 +426,19 @@ impl Slave for ControllerSlave {
             }
             values[self.layout.compute_time as usize] = Value::Real(secs);
             values[self.layout.predicted_cost as usize] = Value::Real(a.predicted_cost);
+            if let Some(m) = self.mirror.as_mut() {
+                let tick_time = self.start + self.tick as f64 * self.period;
+                let (st, cmd) = mirror_messages(
+                    &self.x,
+                    self.joints,
+                    self.points,
+                    self.tick as i64,
+                    tick_time,
+                    &a,
+                    secs,
+                );
+                m.send(st, cmd);
+            }
             self.tick += 1;
         }
         Ok(())

@@ -127,7 +127,10 @@ def cosim(args):
     plant.instantiate()
     ctl.instantiate()
     plant.init({"seed": args.seed})
-    ctl.init({"seed": args.seed})
+    ctl_params = {"seed": args.seed}
+    if args.lcm_url:
+        ctl_params["lcm_url"] = args.lcm_url
+    ctl.init(ctl_params)
     states, actions, costs = [], [], []
     t = 0.0
     balanced = True
@@ -406,6 +409,7 @@ def main():
     c.add_argument("controller")
     c.add_argument("--steps", type=int, default=100)
     c.add_argument("--seed", type=int, default=1)
+    c.add_argument("--lcm-url", default="", help="mirror the controller on LCM")
     c.set_defaults(fn=cosim)
     v = sub.add_parser("validate")
     v.add_argument("fmus", nargs="+")
