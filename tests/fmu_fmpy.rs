@@ -214,3 +214,36 @@ fn ssp_of_plant_and_controller_balances_under_simulate_ssp() {
     assert_eq!(r["steps"], serde_json::json!(100), "{r}");
     assert_eq!(r["balanced"], serde_json::json!(true), "{r}");
 }
+
+/// simulate_fmu on the controller FMU with the states of a recorded episode (iteration 3,
+/// episode 0 of the fixture's `mbmpc run`, from its dataset.csv) as the input signal and
+/// that episode's seed: the FMU gives the recorded actions, bit for bit.
+#[test]
+fn simulate_fmu_on_a_recorded_episode_reproduces_its_actions() {
+    let f = fx();
+    let seed = mbmpc::seeds::episode_seed(1, 3, 0).to_string();
+    let dataset = f.dir.join("run/dataset.csv");
+    for fmi in [2, 3] {
+        let r = fmpy(
+            &[
+                "replay",
+                s(&f.fmu("controller", fmi)),
+                "--dataset",
+                s(&dataset),
+                "--iteration",
+                "3",
+                "--episode-seed",
+                &seed,
+            ],
+            &f.dir,
+        );
+        assert_eq!(r["n"], serde_json::json!(100), "a full recorded episode");
+        let fmu = r["fmu_bits"].as_array().unwrap();
+        assert_eq!(fmu.len(), 100);
+        assert_eq!(
+            r["fmu_bits"], r["recorded_bits"],
+            "FMI {fmi}: {} vs {}",
+            r["fmu"], r["recorded"]
+        );
+    }
+}

@@ -41,6 +41,7 @@ pub struct Layout {
     pub horizon: u32,
     pub iterations: u32,
     pub seed: u32,
+    pub episode_seed: u32,
     pub lcm_url: u32,
 }
 
@@ -188,6 +189,13 @@ pub fn variables(config: &Config) -> (VarList, Layout) {
         Value::Integer(0),
         "episode seed of the exploration and planner streams (as episode_control_t.seed)",
     );
+    let episode_seed = l.add(
+        "episode_seed",
+        Causality::Parameter,
+        Variability::Fixed,
+        Value::String(String::new()),
+        "a 64-bit episode seed in decimal (an mbmpc run's episode_control_t.seed); overrides seed when set",
+    );
     let lcm_url = l.add(
         "lcm_url",
         Causality::Parameter,
@@ -212,6 +220,7 @@ pub fn variables(config: &Config) -> (VarList, Layout) {
         horizon,
         iterations,
         seed,
+        episode_seed,
         lcm_url,
     };
     (l, layout)
@@ -387,7 +396,14 @@ impl Slave for ControllerSlave {
         let mut c = Controller::new(&cfg).map_err(|e| format!("{e:#}"))?;
         crate::control::load_model(&mut c, &self.model_path)
             .map_err(|e| format!("model {}: {e}", self.model_path.display()))?;
-        c.begin_episode(PolicyKind::Mpc, int(values, self.layout.seed) as u64);
+        let seed = match values.get(self.layout.episode_seed as usize) {
+            Some(Value::String(s)) if !s.trim().is_empty() => s
+                .trim()
+                .parse::<u64>()
+                .map_err(|e| format!("episode_seed `{s}`: {e}"))?,
+            _ => int(values, self.layout.seed) as u64,
+        };
+        c.begin_episode(PolicyKind::Mpc, seed);
         self.controller = Some(c);
         self.mirror = match values.get(self.layout.lcm_url as usize) {
             Some(Value::String(url)) if !url.is_empty() => Some(Mirror::start(url)?),

@@ -209,8 +209,14 @@ pub fn model_description(d: &Description, vars: &[Var]) -> String {
     );
     let _ = writeln!(x, "  <ModelVariables>");
     for v in vars {
+        // `initial` spelled out (masters such as FMPy do not apply the default).
+        let initial = match v.causality {
+            Causality::Parameter | Causality::Local => r#" initial="exact""#,
+            Causality::Output => r#" initial="calculated""#,
+            Causality::Input | Causality::Independent => "",
+        };
         let common = format!(
-            r#"name="{}" valueReference="{}" causality="{}" variability="{}" description="{}""#,
+            r#"name="{}" valueReference="{}" causality="{}" variability="{}"{initial} description="{}""#,
             xml_escape(&v.name),
             v.vr,
             causality_name(v.causality),

@@ -164,6 +164,36 @@ def validate(args):
     print(json.dumps({p: validate_fmu(p) for p in args.fmus}))
 
 
+def replay(args):
+    """simulate_fmu on the controller with the states of one recorded episode of an
+    `mbmpc run` (its dataset.csv) as the input signal, at h = T; prints the FMU's actions
+    beside the recorded ones (as bits)."""
+    import csv
+    md = read_model_description(args.controller)
+    xs = names(md, "input")
+    period = float(md.defaultExperiment.stepSize)
+    with open(args.dataset) as fh:
+        rows = [r for r in csv.DictReader(fh)
+                if int(r["iteration"]) == args.iteration and int(r["episode"]) == args.episode]
+    rows.sort(key=lambda r: int(r["step"]))
+    n = len(rows)
+    sig = np.zeros(n, dtype=[("time", np.float64)] + [(x, np.float64) for x in xs])
+    sig["time"] = np.arange(n) * period
+    for x in xs:
+        sig[x] = [float(r[x]) for r in rows]
+    u_name = [v for v in names(md, "output") if v.startswith("u_")][0]
+    res = simulate_fmu(args.controller, input=sig, stop_time=(n - 1) * period + period / 2,
+                       step_size=period, output_interval=period, output=[u_name],
+                       start_values={"episode_seed": args.episode_seed})
+    # res[k] is after the step from t_k: the action computed from the state at t_k is
+    # the output at t_{k+1}.
+    fmu_u = [float(v) for v in res[u_name][1:]]
+    recorded = [float(r[u_name]) for r in rows]
+    print(json.dumps({"n": n, "fmu_bits": [bits(v) for v in fmu_u],
+                      "recorded_bits": [bits(v) for v in recorded[:len(fmu_u)]],
+                      "fmu": fmu_u[:5], "recorded": recorded[:5]}))
+
+
 def simulate(args):
     md = read_model_description(args.controller)
     xs = names(md, "input")
@@ -417,6 +447,13 @@ def main():
     s = sub.add_parser("simulate")
     s.add_argument("controller")
     s.set_defaults(fn=simulate)
+    rp = sub.add_parser("replay")
+    rp.add_argument("controller")
+    rp.add_argument("--dataset", required=True)
+    rp.add_argument("--iteration", type=int, required=True)
+    rp.add_argument("--episode", type=int, default=0)
+    rp.add_argument("--episode-seed", required=True)
+    rp.set_defaults(fn=replay)
     t = sub.add_parser("two-plants")
     t.add_argument("plant")
     t.set_defaults(fn=two_plants)
