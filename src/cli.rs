@@ -132,6 +132,11 @@ pub enum Cmd {
         #[arg(long, default_value_t = 200)]
         plans: usize,
     },
+    /// Packages the MPC controller or the MuJoCo plant as an FMI Co-Simulation FMU.
+    Fmu {
+        #[command(subcommand)]
+        what: crate::fmu::cli::FmuCmd,
+    },
     /// Measures the target joint positions and tracked points of a keyframe.
     Targets {
         config: PathBuf,
@@ -250,6 +255,7 @@ pub fn main_result(cli: Cli) -> Result<()> {
             };
             crate::bench::main(&opts, json)
         }
+        Cmd::Fmu { what } => crate::fmu::cli::run(what),
         Cmd::Targets {
             config: c,
             keyframe,
