@@ -37,11 +37,13 @@ if [ ! -e "$MJ/lib/libmujoco.so.$MUJOCO_VERSION" ]; then
 fi
 ln -sf "libmujoco.so.$MUJOCO_VERSION" "$MJ/lib/libmujoco.so"
 
-# 3. Python side of the tests: the PyPI lcm package (interop peer).
+# 3. Python side of the tests: the PyPI lcm package (interop peer) and FMPy (FMU checks).
+# The marker holds the requirements' hash, so that a changed list is installed again.
 PYDEPS="$DEPS/python"
-if [ ! -e "$PYDEPS/.ok" ]; then
+REQ_HASH=$(sha256sum scripts/requirements-test.txt | cut -d' ' -f1)
+if [ "$(cat "$PYDEPS/.ok" 2>/dev/null)" != "$REQ_HASH" ]; then
   log "installing Python test dependencies into .deps/python"
-  python3 -m pip install -q --target "$PYDEPS" -r scripts/requirements-test.txt
-  touch "$PYDEPS/.ok"
+  python3 -m pip install -q --upgrade --target "$PYDEPS" -r scripts/requirements-test.txt
+  echo "$REQ_HASH" > "$PYDEPS/.ok"
 fi
 log "ok"
