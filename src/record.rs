@@ -44,6 +44,8 @@ pub struct EventLogWriter {
     path: PathBuf,
     file: BufWriter<File>,
     next: i64,
+    /// The last time stamp written: event times never go backwards in the log.
+    last_utime: i64,
 }
 
 impl EventLogWriter {
@@ -57,6 +59,7 @@ impl EventLogWriter {
             path: path.to_path_buf(),
             file: BufWriter::new(file),
             next: 0,
+            last_utime: i64::MIN,
         })
     }
 
@@ -65,8 +68,12 @@ impl EventLogWriter {
         self.next
     }
 
-    /// Appends one event (buffered; see `flush`).
+    /// Appends one event (buffered; see `flush`). Receive times taken by different
+    /// threads of liblcm can be a few µs out of order; the log keeps them non-decreasing,
+    /// as players expect.
     pub fn write(&mut self, utime: i64, channel: &str, data: &[u8]) -> Result<(), RecordError> {
+        let utime = utime.max(self.last_utime);
+        self.last_utime = utime;
         let mut head = Vec::with_capacity(28 + channel.len());
         head.extend_from_slice(&SYNC.to_be_bytes());
         head.extend_from_slice(&self.next.to_be_bytes());
