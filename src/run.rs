@@ -809,12 +809,13 @@ fn run_loop(
     }
     if !opts.quiet {
         s.progress.println(&format!(
-            "{:>4} {:>9} {:>11} {:>11} {:>17} {:>11} {:>11} {:>8}",
+            "{:>4} {:>9} {:>11} {:>11} {:>17} {:>8} {:>11} {:>11} {:>8}",
             "iter",
             "successes",
             "state_cost",
             "input_cost",
             "compute_ms(mean±σ)",
+            "max_ms",
             "pred_err",
             "val_loss",
             "rows"
@@ -871,7 +872,7 @@ fn run_loop(
         ));
         if !opts.quiet {
             s.progress.println(&format!(
-                "{:>4} {:>6}/{:<2} {:>11.3e} {:>11.3e} {:>9.3}±{:<7.3} {:>11.3e} {:>11.3e} {:>8}",
+                "{:>4} {:>6}/{:<2} {:>11.3e} {:>11.3e} {:>9.3}±{:<7.3} {:>8.3} {:>11.3e} {:>11.3e} {:>8}",
                 it,
                 sum.successes,
                 sum.episodes,
@@ -879,6 +880,7 @@ fn run_loop(
                 sum.input_cost,
                 sum.compute_ms_mean,
                 sum.compute_ms_std,
+                sum.compute_ms_max,
                 sum.prediction_error,
                 sum.val_loss,
                 sum.dataset_rows
