@@ -106,7 +106,7 @@
     <motor name="m7" joint="j7" ctrlrange="-1 1"/>
   </actuator>
   <keyframe>
-    <key name="start" qpos="0 1.2200 0 1.7398 0 0.1818 0"/>
-    <key name="inserted" qpos="0 1.4493 0 1.0390 0 0.6533 0"/>
+    <key name="start" qpos="-0.4944 1.3622 0.5693 1.7396 1.6947 -0.5603 0"/>
+    <key name="inserted" qpos="-0.4418 2.3409 2.2246 1.0392 -2.5351 1.5942 0"/>
   </keyframe>
 </mujoco>
