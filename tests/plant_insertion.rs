@@ -400,10 +400,19 @@ fn planar_ik(x: f64, z: f64) -> [f64; 7] {
 #[test]
 fn pd_through_waypoints_over_the_wall_inserts_the_peg() {
     let (q_r, p_r) = measure_targets(&config("insertion.xml"), "inserted").expect("targets");
+    // The keyframe "inserted" is a swivelled configuration; the planar chain's elbow-up
+    // solution puts the peg at the same points.
     let ik = planar_ik(p_r[0], p_r[2]);
+    let mut probe = plant("insertion.xml");
+    probe.set_state(&ik, &[0.0; 7]).expect("state");
+    let planar = probe.observe().points;
+    for (i, pt) in planar.iter().enumerate() {
+        let target = [p_r[3 * i], p_r[3 * i + 1], p_r[3 * i + 2]];
+        assert!(dist(pt, &target) < 2e-4, "{pt:?} vs {target:?}");
+    }
     assert!(
-        (0..7).all(|i| (ik[i] - q_r[i]).abs() < 2e-4),
-        "{ik:?} vs {q_r:?}"
+        (0..7).map(|i| (ik[i] - q_r[i]).abs()).fold(0.0, f64::max) > 0.5,
+        "q_r {q_r:?} is the planar pose"
     );
     for (file, height) in [("insertion.xml", 0.10), ("insertion-obstacle.xml", 0.15)] {
         // Up, over, then straight down in 1 cm steps (a joint-space PD between two far
