@@ -26,10 +26,20 @@
      them, the world with itself does not).
 
      Keyframes: "start" has the vertical peg beside the block with its tip at
-     (0.28, 0, 0.03), below the block's top (0.07), so the direct path to the hole runs
-     through the -x wall (thesis Figure 4.2). "inserted" has the vertical peg in the hole
-     with its tip at (0.40, 0, 0.022), 2 mm above the hole bottom. Both are the analytic
-     elbow-up inverse kinematics of the planar chain (j1 = j3 = j5 = j7 = 0).
+     (0.28, 0, 0.03), below the block's top (0.07), so the direct (Cartesian) path to the
+     hole runs through the -x wall (thesis Figure 4.2). "inserted" has the vertical peg in
+     the hole with its tip at (0.40, 0, 0.022), 2 mm above the hole bottom. Both are arm
+     configurations with the elbow swivelled out of the x-z plane (the 7-joint arm has
+     two redundant degrees of freedom for a vertical peg at a given point, one of them
+     j7, which does not move the peg): found numerically so that the straight joint-space
+     line from "start" to "inserted" carries the peg around and above the block's walls
+     (peg axis >= 1.4 cm from every wall, >= 1.5 cm above the table, elbow and wrist
+     above 6 cm) instead of through the -x wall, as a real arm's joint-space motion does.
+     The elbow-up planar pose (j1 = j3 = j5 = j7 = 0) puts the peg at the same points
+     (tests/plant_insertion.rs). Measured: the PD (Kp 10, Kd 3) toward "inserted" jams
+     the peg against the block's +y side (64 mm from the target after 5 s); CEM with the
+     thesis' settings over the true simulator (tests/insertion_oracle.rs) inserts it in
+     35 steps.
      insertion-obstacle.xml includes this file and adds a wall (thesis Figure 4.12). -->
 <mujoco model="insertion">
   <compiler angle="radian" inertiafromgeom="true" autolimits="true"/>
