@@ -4,7 +4,8 @@
 //! enough". Run with
 //! `cargo test --release --test insertion_oracle -- --ignored --nocapture`;
 //! `ORACLE_CONFIG`, `ORACLE_SAMPLES`, `ORACLE_ITERATIONS`, `ORACLE_STEPS` override the
-//! config file, K, CEM iterations and episode length.
+//! config file, K, CEM iterations and episode length; `ORACLE_SEED` (default 1) picks the
+//! noisy initial state.
 
 use std::cell::RefCell;
 use std::path::PathBuf;
@@ -115,7 +116,7 @@ fn oracle_mpc_over_the_true_simulator() {
         m,
     };
     let mut real = Plant::load(&cfg.plant).expect("plant");
-    real.reset(1);
+    real.reset(env_usize("ORACLE_SEED").unwrap_or(1) as u64);
     let (mut state_cost, mut input_cost) = (0.0, 0.0);
     for k in 0..steps {
         let x = state_vector(&real.observe());
