@@ -205,6 +205,18 @@ fn ln_poly(x: f32) -> f32 {
     m + y + 0.693_359_4 * e
 }
 
+/// Σ_k (x[idx[k]] − target[k])², the squared distance of the Lorentzian term.
+#[inline]
+fn sq_dist(x: &[f32], idx: &[usize], target: &[f32]) -> f32 {
+    idx.iter()
+        .zip(target)
+        .map(|(&i, t)| {
+            let d = x[i] - t;
+            d * d
+        })
+        .sum()
+}
+
 /// `Σ_j w_j (x_j − t_j)²` over the dimensions with `w_j ≠ 0`, in 8 lanes.
 #[inline(always)]
 fn weighted_sq(x: &[f32], t: &[f32], w: &[f32]) -> f32 {
@@ -493,17 +505,7 @@ impl Cost {
                     target,
                     w,
                     alpha,
-                } => {
-                    let d2: f32 = idx
-                        .iter()
-                        .zip(target)
-                        .map(|(&i, t)| {
-                            let d = x[i] - t;
-                            d * d
-                        })
-                        .sum();
-                    w * (d2 + alpha).ln()
-                }
+                } => w * (sq_dist(x, idx, target) + alpha).ln(),
             };
         }
         c
@@ -553,15 +555,7 @@ impl Cost {
                         w,
                         alpha,
                     } => {
-                        let d2: f32 = idx
-                            .iter()
-                            .zip(target)
-                            .map(|(&i, t)| {
-                                let d = x[i] - t;
-                                d * d
-                            })
-                            .sum();
-                        let k = 2.0 * w / (d2 + alpha);
+                        let k = 2.0 * w / (sq_dist(x, idx, target) + alpha);
                         for (&i, t) in idx.iter().zip(target) {
                             gxr[i] += k * (x[i] - t);
                         }
