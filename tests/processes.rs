@@ -20,6 +20,22 @@ fn config() -> PathBuf {
     repo().join("configs/cartpole-shooting.toml")
 }
 
+/// `mbmpc run` of the test config into `out`, quiet, on a port of its own, with overrides.
+fn run_cmd(out: &Path, sets: &[String]) -> Command {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_mbmpc"));
+    cmd.arg("run")
+        .arg(config())
+        .arg("--out")
+        .arg(out)
+        .arg("--quiet");
+    cmd.arg("--set")
+        .arg(format!("lcm.url=\"{}\"", unique_lcm_url()));
+    for s in sets {
+        cmd.arg("--set").arg(s);
+    }
+    cmd
+}
+
 fn role(role: &str, url: &str, extra: &[&str]) -> Command {
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_mbmpc"));
     cmd.arg(role).arg(config()).env("LCM_DEFAULT_URL", url);
@@ -111,24 +127,18 @@ fn realtime_plant_without_controller_counts_faults() {
 fn realtime_run_completes() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("run");
-    let mut cmd = Command::new(env!("CARGO_BIN_EXE_mbmpc"));
-    cmd.arg("run")
-        .arg(config())
-        .arg("--out")
-        .arg(&out)
-        .arg("--quiet");
-    for s in [
-        format!("lcm.url=\"{}\"", unique_lcm_url()),
-        "lcm.mode=realtime".into(),
-        "lcm.command_timeout_ms=100".into(),
-        "initial.episodes=4".into(),
-        "initial.steps=25".into(),
-        "experiment.iterations=1".into(),
-        "experiment.episodes=1".into(),
-        "task.steps=50".into(),
-    ] {
-        cmd.arg("--set").arg(s);
-    }
+    let cmd = run_cmd(
+        &out,
+        &[
+            "lcm.mode=realtime".into(),
+            "lcm.command_timeout_ms=100".into(),
+            "initial.episodes=4".into(),
+            "initial.steps=25".into(),
+            "experiment.iterations=1".into(),
+            "experiment.episodes=1".into(),
+            "task.steps=50".into(),
+        ],
+    );
     let mut run = ChildGuard::spawn("run", cmd).unwrap();
     if let Err(e) = run.expect_success(Duration::from_secs(60)) {
         panic!("{e}\n{}", run.log_report());
@@ -210,20 +220,14 @@ fn controller_rejects_a_bad_model() {
 fn runner_reports_a_hung_child() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("run");
-    let mut cmd = Command::new(env!("CARGO_BIN_EXE_mbmpc"));
-    cmd.arg("run")
-        .arg(config())
-        .arg("--out")
-        .arg(&out)
-        .arg("--quiet");
-    for s in [
-        format!("lcm.url=\"{}\"", unique_lcm_url()),
-        "initial.episodes=100000".into(),
-        "lcm.command_timeout_ms=600000".into(),
-        "lcm.episode_timeout_s=600".into(),
-    ] {
-        cmd.arg("--set").arg(s);
-    }
+    let cmd = run_cmd(
+        &out,
+        &[
+            "initial.episodes=100000".into(),
+            "lcm.command_timeout_ms=600000".into(),
+            "lcm.episode_timeout_s=600".into(),
+        ],
+    );
     let mut run = ChildGuard::spawn("run", cmd).unwrap();
     let pid = run.id();
     let mut log_pid = None;
