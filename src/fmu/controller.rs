@@ -113,19 +113,7 @@ fn planner_numbers(p: &PlannerConfig) -> (&'static str, usize, usize, usize) {
 /// The controller FMU's variables for a task.
 pub fn variables(config: &Config) -> (VarList, Layout) {
     let mut l = VarList::new();
-    let x = config
-        .state_names()
-        .iter()
-        .map(|n| {
-            l.add(
-                n,
-                Causality::Input,
-                Variability::Continuous,
-                Value::Real(0.0),
-                "state entry (q: rad or m, qd: rad/s or m/s, p: m, pd: m/s)",
-            )
-        })
-        .collect();
+    let x = l.add_state(&config.state_names(), Causality::Input);
     let u = config
         .action_names()
         .iter()

@@ -43,19 +43,7 @@ pub fn variables(config: &Config, nominal_q: &[f64], nominal_qd: &[f64]) -> (Var
             )
         })
         .collect();
-    let x = config
-        .state_names()
-        .iter()
-        .map(|n| {
-            l.add(
-                n,
-                Causality::Output,
-                Variability::Continuous,
-                Value::Real(0.0),
-                "state entry (q: rad or m, qd: rad/s or m/s, p: m, pd: m/s)",
-            )
-        })
-        .collect();
+    let x = l.add_state(&config.state_names(), Causality::Output);
     let seed = l.add(
         "seed",
         Causality::Parameter,

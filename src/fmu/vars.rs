@@ -86,6 +86,24 @@ impl VarList {
         );
         l
     }
+    /// Adds one continuous Real variable per entry of the task's state vector, named as
+    /// in dataset.csv (`q_<joint>`, `qd_<joint>`, `p_<site>_x`, ...); returns their value
+    /// references in state order.
+    pub fn add_state(&mut self, names: &[String], causality: Causality) -> Vec<u32> {
+        names
+            .iter()
+            .map(|n| {
+                self.add(
+                    n,
+                    causality,
+                    Variability::Continuous,
+                    Value::Real(0.0),
+                    "state entry (q: rad or m, qd: rad/s or m/s, p: m, pd: m/s)",
+                )
+            })
+            .collect()
+    }
+
     /// Adds a variable and returns its value reference.
     pub fn add(
         &mut self,
