@@ -50,6 +50,10 @@ pub enum Cmd {
         /// Iteration the model is for (metadata and seed). Default 1.
         #[arg(long, default_value_t = 1)]
         iteration: i32,
+        /// Start from this model's weights instead of random ones (`[model] warm_start`;
+        /// re-expressed for the new data's normalisation).
+        #[arg(long, value_name = "MODEL")]
+        init: Option<PathBuf>,
         /// Do not publish MODEL on LCM.
         #[arg(long)]
         no_publish: bool,
@@ -169,6 +173,7 @@ pub fn main_result(cli: Cli) -> Result<()> {
             data,
             out,
             iteration,
+            init,
             no_publish,
             sets,
         } => crate::train_cmd::run(
@@ -176,6 +181,7 @@ pub fn main_result(cli: Cli) -> Result<()> {
             &data,
             &out,
             iteration,
+            init.as_deref(),
             !no_publish,
         ),
         Cmd::Run {

@@ -31,6 +31,8 @@ pub struct Controller {
     policy: PolicyKind,
     rng: Pcg64Mcg,
     x32: Vec<f32>,
+    /// The PD's exploration noise of the previous step (empty at an episode's start).
+    pd_noise: Vec<f64>,
 }
 
 /// The `POLICY_*` codes of robot_command_t.
@@ -53,6 +55,7 @@ impl Controller {
             policy: PolicyKind::Random,
             rng: Pcg64Mcg::seed_from_u64(0),
             x32: vec![0.0; n],
+            pd_noise: Vec::new(),
         })
     }
 
@@ -75,6 +78,7 @@ impl Controller {
         self.rng = Pcg64Mcg::seed_from_u64(stream_seed(seed, Stream::Control));
         self.planner.reseed(stream_seed(seed, Stream::Planner));
         self.planner.reset();
+        self.pd_noise.clear();
     }
 
     fn uniform(&mut self, scale: f64) -> Vec<f64> {
@@ -130,13 +134,25 @@ impl Controller {
                 predicted_cost: 0.0,
             };
         };
-        let noise = self.uniform(pd.noise);
+        let draw = self.uniform(pd.noise);
         let t = &self.config.task;
+        let centred: Vec<f64> = draw
+            .iter()
+            .enumerate()
+            .map(|(j, w)| w - 0.5 * (t.action_low[j] + t.action_high[j]))
+            .collect();
+        // n_k = ρ n_{k-1} + √(1 − ρ²) w_k: the same spread per step, persisting ~1/(1 − ρ).
+        let rho = pd.noise_correlation;
+        if self.pd_noise.len() == m {
+            let keep = (1.0 - rho * rho).sqrt();
+            for (n, w) in self.pd_noise.iter_mut().zip(&centred) {
+                *n = rho * *n + keep * w;
+            }
+        } else {
+            self.pd_noise = centred;
+        }
         let u = (0..m)
-            .map(|j| {
-                let mid = 0.5 * (t.action_low[j] + t.action_high[j]);
-                pd.kp * (pd.target[j] - x[j]) - pd.kd * x[nj + j] + (noise[j] - mid)
-            })
+            .map(|j| pd.kp * (pd.target[j] - x[j]) - pd.kd * x[nj + j] + self.pd_noise[j])
             .collect();
         Action {
             u,

@@ -393,7 +393,7 @@ impl Session {
             .join("models")
             .join(format!("model-{iteration:03}.json"));
         let cfg = self.dir.join("config.toml");
-        let args = vec![
+        let mut args = vec![
             "train".to_string(),
             cfg.display().to_string(),
             "--data".into(),
@@ -403,6 +403,15 @@ impl Session {
             "--iteration".into(),
             iteration.to_string(),
         ];
+        // Warm start from the previous iteration's model (the first trains from scratch).
+        let previous = self
+            .dir
+            .join("models")
+            .join(format!("model-{:03}.json", iteration - 1));
+        if self.config.model.warm_start && previous.is_file() {
+            args.push("--init".into());
+            args.push(previous.display().to_string());
+        }
         let url = self.config.lcm.url.clone().unwrap_or_default();
         let started = Instant::now();
         let mut child = spawn_role("train", &args, &self.dir.join("logs/train.log"), &url)?;

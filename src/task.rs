@@ -55,6 +55,12 @@ pub struct PdConfig {
     /// Exploration noise: uniform ± this fraction of each action bound. Default 0.1.
     #[serde(default = "default_pd_noise")]
     pub noise: f64,
+    /// Step-to-step correlation ρ of the noise, in [0, 1): n_k = ρ n_{k-1} + √(1 − ρ²) w_k
+    /// with w_k the uniform draw above (the first step: n_0 = w_0), so each step's noise
+    /// has the same spread as white noise but persists for about 1/(1 − ρ) steps and
+    /// carries the arm away from the PD's path instead of averaging out. Default 0 (white).
+    #[serde(default)]
+    pub noise_correlation: f64,
 }
 
 fn default_pd_noise() -> f64 {
@@ -135,6 +141,9 @@ impl TaskConfig {
                     "pd.target",
                     format!("needs {m} entries and a joint per actuator"),
                 );
+            }
+            if !(0.0..1.0).contains(&pd.noise_correlation) {
+                return bad("pd.noise_correlation", "must be in [0, 1)".into());
             }
         }
         Ok(())

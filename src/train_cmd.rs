@@ -7,7 +7,7 @@ use anyhow::{Context, Result};
 
 use crate::config::Config;
 use crate::dataset;
-use crate::model::train::{train, TrainReport};
+use crate::model::train::{train_from, TrainReport};
 use crate::msg::model_update_t;
 use crate::seeds::{episode_seed, stream_seed, Stream};
 
@@ -20,12 +20,14 @@ pub fn train_seed(config: &Config, iteration: i32) -> u64 {
 }
 
 /// Trains on `data` (windowed to the config's most recent iterations), writes `out`.
-/// Returns the report and the file's sha256.
+/// With `init`, training starts from that model file's weights. Returns the report and
+/// the file's sha256.
 pub fn train_to_file(
     config: &Config,
     data: &Path,
     out: &Path,
     iteration: i32,
+    init: Option<&Path>,
 ) -> Result<(TrainReport, String)> {
     let n = config.state_dim();
     let m = config.action_dim();
@@ -35,8 +37,20 @@ pub fn train_to_file(
     if t.is_empty() {
         anyhow::bail!("{}: no usable transitions to train on", data.display());
     }
-    let (model, report) = train(&t, &config.model, train_seed(config, iteration))
-        .with_context(|| format!("training on {}", data.display()))?;
+    let init = match init {
+        Some(p) => Some(
+            crate::model::file::load(p)
+                .with_context(|| format!("loading the initial model {}", p.display()))?,
+        ),
+        None => None,
+    };
+    let (model, report) = train_from(
+        &t,
+        &config.model,
+        train_seed(config, iteration),
+        init.as_ref(),
+    )
+    .with_context(|| format!("training on {}", data.display()))?;
     if let Some(dir) = out.parent() {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
@@ -53,8 +67,15 @@ pub fn train_to_file(
     Ok((report, hash))
 }
 
-pub fn run(config: &Config, data: &Path, out: &Path, iteration: i32, publish: bool) -> Result<()> {
-    let (report, hash) = train_to_file(config, data, out, iteration)?;
+pub fn run(
+    config: &Config,
+    data: &Path,
+    out: &Path,
+    iteration: i32,
+    init: Option<&Path>,
+    publish: bool,
+) -> Result<()> {
+    let (report, hash) = train_to_file(config, data, out, iteration, init)?;
     let abs = std::fs::canonicalize(out).unwrap_or_else(|_| out.to_path_buf());
     eprintln!(
         "train: iteration {iteration}: {} samples, train loss {:.3e}, validation loss {:.3e}, {:.1} s -> {}",

@@ -217,3 +217,77 @@ fn measure_output_normalisation() {
         );
     }
 }
+
+/// Predictions of `model` on the first `rows` rows of `data`.
+fn predictions(model: &mbmpc::model::DynamicsModel, data: &Transitions, rows: usize) -> Vec<f32> {
+    let (s, m) = (data.state_dim, data.action_dim);
+    let mut out = vec![0.0; rows * s];
+    let mut ws = Workspace::new();
+    model
+        .predict_batch(
+            &data.x[..rows * s],
+            &data.u[..rows * m],
+            rows,
+            &mut out,
+            &mut ws,
+        )
+        .expect("predict");
+    out
+}
+
+#[test]
+fn renormalize_keeps_the_function() {
+    use mbmpc::model::{renormalize, Normalizer};
+    let data = linear_data(500, 3);
+    let cfg = TrainConfig {
+        epochs: 5,
+        ..TrainConfig::default()
+    };
+    let (mut model, _) = train(&data, &cfg, 1).expect("train");
+    let before = predictions(&model, &data, 100);
+    // Other normalisers, far from the fitted ones.
+    let mut rng = Pcg64Mcg::seed_from_u64(9);
+    let mut other = |n: usize| Normalizer {
+        mean: (0..n).map(|_| rng.gen_range(-2.0..2.0)).collect(),
+        std: (0..n).map(|_| rng.gen_range(0.1..5.0)).collect(),
+    };
+    let (input_norm, output_norm) = (other(5), other(4));
+    let mlp = renormalize(&model, &input_norm, &output_norm);
+    assert_ne!(mlp, model.mlp, "the weights must change");
+    model.mlp = mlp;
+    model.input_norm = input_norm;
+    model.output_norm = output_norm;
+    let after = predictions(&model, &data, 100);
+    for (a, b) in before.iter().zip(&after) {
+        assert!((a - b).abs() <= 1e-4 * (1.0 + a.abs()), "{a} vs {b}");
+    }
+}
+
+#[test]
+fn warm_start_continues_from_the_given_model() {
+    use mbmpc::model::train_from;
+    let data = linear_data(2000, 1);
+    let cfg = TrainConfig {
+        epochs: 10,
+        ..TrainConfig::default()
+    };
+    let (first, r1) = train(&data, &cfg, 5).expect("train");
+    // Ten more epochs from the first model beat ten from scratch (same seed).
+    let (_, warm) = train_from(&data, &cfg, 6, Some(&first)).expect("warm");
+    let (_, cold) = train_from(&data, &cfg, 6, None).expect("cold");
+    assert!(
+        warm.epoch_losses[0] < 0.5 * cold.epoch_losses[0],
+        "{warm:?} {cold:?}"
+    );
+    assert!(warm.train_loss < r1.train_loss, "{warm:?} {r1:?}");
+    assert!(warm.train_loss < cold.train_loss, "{warm:?} {cold:?}");
+    // A model of another shape is ignored: the result is the from-scratch one.
+    let wide = TrainConfig {
+        hidden: vec![8],
+        ..cfg.clone()
+    };
+    let (other, _) = train(&data, &wide, 5).expect("train");
+    let (ignored, _) = train_from(&data, &cfg, 6, Some(&other)).expect("ignored");
+    let (scratch, _) = train(&data, &cfg, 6).expect("scratch");
+    assert_eq!(ignored.mlp, scratch.mlp);
+}

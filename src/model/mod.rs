@@ -13,7 +13,7 @@ pub use data::{DataError, Transitions};
 pub use dynamics::{Dynamics, DynamicsModel, Normalizer};
 pub use file::{file_sha256, load, load_with_meta, save, ModelMeta};
 pub use mlp::{Mlp, WeightInit, Workspace};
-pub use train::{train, TrainConfig, TrainError, TrainReport};
+pub use train::{renormalize, train, train_from, TrainConfig, TrainError, TrainReport};
 
 use thiserror::Error;
 

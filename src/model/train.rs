@@ -48,6 +48,13 @@ pub struct TrainConfig {
     /// relative error of the predicted change in x and θ 1e-6 with vs 1.5e-3 / 7.8e-4
     /// without.
     pub normalize_output: bool,
+    /// Start each iteration's training from the previous iteration's model instead of
+    /// fresh random weights (`mbmpc run` passes `models/model-<i-1>.json`; the first
+    /// model starts from random weights). The old network is first re-expressed exactly
+    /// for the new data's normalisation (first layer's weights and bias, last layer's),
+    /// so training begins from the same function and accumulates over iterations.
+    /// Default false (every model from scratch).
+    pub warm_start: bool,
 }
 
 impl Default for TrainConfig {
@@ -64,6 +71,7 @@ impl Default for TrainConfig {
             window_iterations: None,
             init: WeightInit::GlorotUniform,
             normalize_output: true,
+            warm_start: false,
         }
     }
 }
@@ -204,12 +212,56 @@ fn mse(model: &DynamicsModel, data: &Transitions, rows: &[usize], ws: &mut Works
     (total / rows.len().max(1) as f64) as f32
 }
 
-/// Fits a [`DynamicsModel`] to `data` with mini-batch Adam. The same data, config and
-/// seed give the same model, bit for bit.
+/// Fits a [`DynamicsModel`] to `data` with mini-batch Adam from random weights. The same
+/// data, config and seed give the same model, bit for bit.
 pub fn train(
     data: &Transitions,
     cfg: &TrainConfig,
     seed: u64,
+) -> Result<(DynamicsModel, TrainReport), TrainError> {
+    train_from(data, cfg, seed, None)
+}
+
+/// `old`'s network, re-expressed for new normalisers: the returned MLP maps inputs
+/// normalised by `input_norm` to outputs normalised by `output_norm` exactly as `old`
+/// maps its own (up to f32 rounding). Only the first and last layers change.
+pub fn renormalize(old: &DynamicsModel, input_norm: &Normalizer, output_norm: &Normalizer) -> Mlp {
+    let mut mlp = old.mlp.clone();
+    // z_old_i = a_i + c_i z_new_i with c = σ_new/σ_old, a = (μ_new − μ_old)/σ_old.
+    if let Some(first) = mlp.layers.first_mut() {
+        let outs = first.outputs;
+        for i in 0..first.inputs {
+            let c = input_norm.std[i] / old.input_norm.std[i];
+            let a = (input_norm.mean[i] - old.input_norm.mean[i]) / old.input_norm.std[i];
+            for o in 0..outs {
+                let w = first.weights[i * outs + o];
+                first.bias[o] += a * w;
+                first.weights[i * outs + o] = c * w;
+            }
+        }
+    }
+    // y_new_j = (μ_old_j − μ_new_j)/σ_new_j + (σ_old_j/σ_new_j) y_old_j.
+    if let Some(last) = mlp.layers.last_mut() {
+        let outs = last.outputs;
+        for j in 0..outs {
+            let r = old.output_norm.std[j] / output_norm.std[j];
+            let shift = (old.output_norm.mean[j] - output_norm.mean[j]) / output_norm.std[j];
+            for k in 0..last.inputs {
+                last.weights[k * outs + j] *= r;
+            }
+            last.bias[j] = r * last.bias[j] + shift;
+        }
+    }
+    mlp
+}
+
+/// [`train`], starting from `init`'s weights when it is given and has the configured
+/// shape (hidden widths, state and action sizes); otherwise from random weights.
+pub fn train_from(
+    data: &Transitions,
+    cfg: &TrainConfig,
+    seed: u64,
+    init: Option<&DynamicsModel>,
 ) -> Result<(DynamicsModel, TrainReport), TrainError> {
     let start = Instant::now();
     check_config(cfg)?;
@@ -279,6 +331,19 @@ pub fn train(
     sizes.extend_from_slice(&cfg.hidden);
     sizes.push(s);
     let mut mlp = Mlp::init(&sizes, cfg.init, &mut rng);
+    if let Some(old) = init {
+        let fits = old.state_dim == s
+            && old.action_dim == m
+            && old.mlp.sizes() == sizes
+            && old.input_norm.dim() == d_in
+            && old.output_norm.dim() == s;
+        if fits {
+            let warm = renormalize(old, &input_norm, &output_norm);
+            if warm.is_finite() {
+                mlp = warm;
+            }
+        }
+    }
     let mut grads = mlp.zero_grads();
     let lengths: Vec<usize> = grads.tensors().iter().map(|t| t.len()).collect();
     let mut adam = Adam::new(&lengths, cfg.learning_rate, cfg.beta1, cfg.beta2, cfg.eps);
