@@ -150,6 +150,23 @@ pub enum Cmd {
     },
 }
 
+/// An error and its causes as one line, `outer: cause: cause`, leaving out a cause whose
+/// text the line already has (many of our errors print their source themselves).
+pub fn error_chain(e: &anyhow::Error) -> String {
+    let mut line = String::new();
+    for cause in e.chain() {
+        let text = cause.to_string();
+        if line.contains(&text) {
+            continue;
+        }
+        if !line.is_empty() {
+            line.push_str(": ");
+        }
+        line.push_str(&text);
+    }
+    line
+}
+
 pub fn main_result(cli: Cli) -> Result<()> {
     match cli.command {
         Cmd::Sim { config: c, sets } => {
@@ -272,5 +289,20 @@ pub fn main_result(cli: Cli) -> Result<()> {
             println!("p_r = {p:?}");
             Ok(())
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::error_chain;
+
+    #[test]
+    fn error_chain_names_each_cause_once() {
+        let io = std::io::Error::new(std::io::ErrorKind::NotFound, "no such file");
+        let inner = anyhow::Error::new(io).context("cannot read a.toml: no such file");
+        let e = inner.context("loading the run");
+        assert_eq!(error_chain(&e), "loading the run: cannot read a.toml: no such file");
+        let plain = anyhow::anyhow!("bad").context("outer");
+        assert_eq!(error_chain(&plain), "outer: bad");
     }
 }

@@ -4,7 +4,7 @@ use clap::Parser;
 fn main() {
     let cli = mbmpc::cli::Cli::parse();
     if let Err(e) = mbmpc::cli::main_result(cli) {
-        eprintln!("mbmpc: error: {e:#}");
+        eprintln!("mbmpc: error: {}", mbmpc::cli::error_chain(&e));
         std::process::exit(1);
     }
 }
