@@ -301,7 +301,10 @@ mod tests {
         let io = std::io::Error::new(std::io::ErrorKind::NotFound, "no such file");
         let inner = anyhow::Error::new(io).context("cannot read a.toml: no such file");
         let e = inner.context("loading the run");
-        assert_eq!(error_chain(&e), "loading the run: cannot read a.toml: no such file");
+        assert_eq!(
+            error_chain(&e),
+            "loading the run: cannot read a.toml: no such file"
+        );
         let plain = anyhow::anyhow!("bad").context("outer");
         assert_eq!(error_chain(&plain), "outer: bad");
     }

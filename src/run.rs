@@ -103,9 +103,17 @@ impl Drop for ChildGuard {
 }
 
 /// Starts `mbmpc <args>` as a child whose stdout and stderr go to `log`; the child dies
-/// with the runner (PR_SET_PDEATHSIG).
+/// with the runner (PR_SET_PDEATHSIG). The child runs the runner's own executable through
+/// /proc/self/exe, so a `cargo build` that replaces the file during a run neither breaks
+/// the run nor mixes two builds in it.
 pub fn spawn_role(name: &str, args: &[String], log: &Path, lcm_url: &str) -> Result<ChildGuard> {
-    let exe = std::env::current_exe().context("locating the mbmpc executable")?;
+    let path = std::env::current_exe().context("locating the mbmpc executable")?;
+    let own = Path::new("/proc/self/exe");
+    let exe = if own.exists() {
+        own.to_path_buf()
+    } else {
+        path.clone()
+    };
     let out = OpenOptions::new()
         .create(true)
         .append(true)
@@ -113,6 +121,7 @@ pub fn spawn_role(name: &str, args: &[String], log: &Path, lcm_url: &str) -> Res
         .with_context(|| format!("opening {}", log.display()))?;
     let err = out.try_clone()?;
     let mut cmd = Command::new(exe);
+    cmd.arg0(&path);
     // Children run in the log's folder, so that files MuJoCo writes on its own
     // (MUJOCO_LOG.TXT with its warnings) land beside the logs; every path passed is
     // absolute.

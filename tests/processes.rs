@@ -273,3 +273,31 @@ fn runner_reports_a_hung_child() {
         "the hung child was killed"
     );
 }
+
+/// The runner starts its children (`train` anew every iteration) from its own executable,
+/// so replacing the file during a run, as `cargo build` does, does not break the run.
+#[test]
+fn run_survives_its_executable_being_replaced() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let exe = tmp.path().join("mbmpc");
+    std::fs::copy(env!("CARGO_BIN_EXE_mbmpc"), &exe).expect("copy the binary");
+    let out = tmp.path().join("run");
+    let mut copy = Command::new(&exe);
+    copy.args(run_cmd(&out, &["experiment.iterations=3".into()]).get_args());
+    let mut run = ChildGuard::spawn("mbmpc-run", copy).expect("spawn the copy");
+    // Once the first model exists the children are up; then the file goes away and
+    // something that is not mbmpc takes its place.
+    let first_model = out.join("models/model-001.json");
+    assert!(
+        wait_until(Duration::from_secs(60), || first_model.exists()),
+        "no first model within 60 s: {}",
+        run.log_report()
+    );
+    std::fs::remove_file(&exe).expect("remove the binary");
+    std::fs::write(&exe, "#!/bin/sh\nexit 3\n").expect("replace the binary");
+    if let Err(e) = run.expect_success(Duration::from_secs(120)) {
+        panic!("{e}");
+    }
+    let iterations = std::fs::read_to_string(out.join("iterations.csv")).expect("iterations");
+    assert_eq!(iterations.lines().count(), 4, "{iterations}");
+}
