@@ -49,8 +49,8 @@ pub struct BenchOptions {
     pub plans: usize,
     /// Untimed plans before the timed ones. Default 20.
     pub warmup: usize,
-    /// Only the planners whose "task/planner" name contains this (for profiling).
-    /// Default: all.
+    /// Only the planners whose "task/planner" name contains this (for profiling; `mbmpc
+    /// bench` reads it from the environment variable `MBMPC_BENCH_ONLY`). Default: all.
     pub only: Option<String>,
 }
 
@@ -547,7 +547,11 @@ pub fn format_table(r: &BenchReport) -> String {
 
 /// `mbmpc bench`: runs and prints the table, or one JSON object with `json`.
 pub fn main(opts: &BenchOptions, json: bool) -> anyhow::Result<()> {
-    let report = run(opts)?;
+    let mut opts = opts.clone();
+    if opts.only.is_none() {
+        opts.only = std::env::var("MBMPC_BENCH_ONLY").ok();
+    }
+    let report = run(&opts)?;
     if json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {

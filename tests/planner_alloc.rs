@@ -1,5 +1,5 @@
 //! After the first call, `plan()` allocates nothing but the returned action (one vector
-//! of m floats): every buffer is the planner's and reused. Counted with a global
+//! of m floats), on one thread or several: every buffer is the planner's and reused. Counted with a global
 //! allocator; this file holds one test so that no other test allocates meanwhile.
 
 use std::alloc::{GlobalAlloc, Layout, System};
@@ -74,7 +74,12 @@ fn plan_allocates_only_its_result() {
         },
     ];
     let x0 = vec![0.1f32; 32];
-    for cfg in &cfgs {
+    // With two threads too: the planner's worker threads are made once, with it.
+    let mut two = cfgs[..2].to_vec();
+    for cfg in &mut two {
+        cfg.set_threads(2);
+    }
+    for cfg in cfgs.iter().chain(&two) {
         let mut p = build(cfg, &[-1.0; 7], &[1.0; 7], 0).expect("build");
         p.plan(&model, &cost, &x0).expect("first plan");
         for _ in 0..3 {
@@ -82,7 +87,12 @@ fn plan_allocates_only_its_result() {
             let plan = p.plan(&model, &cost, &x0).expect("plan");
             let n = ALLOCS.load(Ordering::Relaxed) - before;
             assert!(plan.action.len() == 7);
-            assert!(n <= 1, "{}: {n} allocations in one plan", cfg.kind_name());
+            assert!(
+                n <= 1,
+                "{} ({} threads): {n} allocations in one plan",
+                cfg.kind_name(),
+                cfg.threads()
+            );
         }
     }
 }

@@ -37,6 +37,23 @@ pub trait Dynamics: Sync {
         gu: &mut [f32],
         ws: &mut Workspace,
     );
+    /// The model's parts when it is the learned MLP step of [`DynamicsModel`], so that a
+    /// planner can fold the normalisations into the weights; `None` (the default) for
+    /// any other model.
+    fn mlp_step(&self) -> Option<MlpStep<'_>> {
+        None
+    }
+}
+
+/// The parts of a model `x' = x + out_std · mlp(([x, u] − in_mean) / in_std) + out_mean`.
+#[derive(Clone, Copy, Debug)]
+pub struct MlpStep<'a> {
+    /// Normalisation of the network input [x, u].
+    pub input_norm: &'a Normalizer,
+    /// Normalisation of the state change the network predicts.
+    pub output_norm: &'a Normalizer,
+    /// The network.
+    pub mlp: &'a Mlp,
 }
 
 /// Per-feature affine normalisation `z = (v - mean) / std`.
@@ -331,6 +348,14 @@ impl Dynamics for DynamicsModel {
 
     fn step(&self, xs: &[f32], us: &[f32], n: usize, x_next: &mut [f32], ws: &mut Workspace) {
         self.step_unchecked(xs, us, n, x_next, ws);
+    }
+
+    fn mlp_step(&self) -> Option<MlpStep<'_>> {
+        Some(MlpStep {
+            input_norm: &self.input_norm,
+            output_norm: &self.output_norm,
+            mlp: &self.mlp,
+        })
     }
 
     fn vjp(

@@ -197,6 +197,68 @@ pub fn dense_product(n: usize, layer: &Layer, input: &[f32], out: &mut [f32]) ->
     tiles::dense_layer(n, layer, input, false, out)
 }
 
+/// The operands of one [`dense_fused`] call over `n` rows.
+pub struct FusedInput<'a> {
+    /// The first `k1` input columns of each row, row-major with row stride `k1`.
+    pub a: &'a [f32],
+    /// Columns of the input taken from `a` (the rest come from `a2`).
+    pub k1: usize,
+    /// The remaining `inputs − k1` columns, row stride `inputs − k1` (empty when
+    /// `k1 == inputs`).
+    pub a2: &'a [f32],
+    /// Added to the output after the bias (n × outputs), or empty for none.
+    pub residual: &'a [f32],
+    /// Whether a ReLU follows.
+    pub relu: bool,
+}
+
+/// `out = act([a, a2] · W + b) + residual` for `n` rows: the input may be split in two
+/// row-major parts (a state and an action, without copying them into one row) and a
+/// residual may be added after the bias (a state update `x' = x + f(x, u)`). Runs the
+/// tiled kernels where this CPU and the layer's width have one, `sgemm` otherwise; in
+/// both, a row's result does not depend on the other rows of the call. `scratch` is
+/// only used on the `sgemm` path (to join the two parts).
+///
+/// # Panics
+/// If a slice is shorter than its shape.
+pub fn dense_fused(
+    n: usize,
+    layer: &Layer,
+    x: &FusedInput<'_>,
+    out: &mut [f32],
+    scratch: &mut Vec<f32>,
+) {
+    let (k, c) = (layer.inputs, layer.outputs);
+    let k2 = k - x.k1.min(k);
+    assert!(x.k1 <= k && x.a.len() >= n * x.k1 && x.a2.len() >= n * k2 && out.len() >= n * c);
+    assert!(x.residual.is_empty() || x.residual.len() >= n * c);
+    if tiles::dense_split(n, layer, x, out) {
+        return;
+    }
+    let input: &[f32] = if k2 == 0 {
+        x.a
+    } else {
+        resize(scratch, n * k);
+        for (r, row) in scratch.chunks_exact_mut(k).take(n).enumerate() {
+            row[..x.k1].copy_from_slice(&x.a[r * x.k1..(r + 1) * x.k1]);
+            row[x.k1..].copy_from_slice(&x.a2[r * k2..(r + 1) * k2]);
+        }
+        scratch
+    };
+    gemm(n, k, c, input, (k, 1), &layer.weights, (c, 1), 0.0, out, c);
+    for (r, row) in out.chunks_exact_mut(c).take(n).enumerate() {
+        for (v, b) in row.iter_mut().zip(&layer.bias) {
+            let z = *v + b;
+            *v = if x.relu { z.max(0.0) } else { z };
+        }
+        if !x.residual.is_empty() {
+            for (v, res) in row.iter_mut().zip(&x.residual[r * c..(r + 1) * c]) {
+                *v += res;
+            }
+        }
+    }
+}
+
 /// A dense layer `out = act(in · W + b)` for many rows without packing either operand:
 /// W's rows are already contiguous panels, so a register tile of R rows × C columns
 /// accumulates `in[r, i] · W[i, c..c + C]` over i with the weights streaming from L1, and
@@ -217,9 +279,31 @@ mod tiles {
         relu: bool,
         out: &mut [f32],
     ) -> bool {
+        let x = super::FusedInput {
+            a: input,
+            k1: layer.inputs,
+            a2: &[],
+            residual: &[],
+            relu,
+        };
+        dense_split(n, layer, &x, out)
+    }
+
+    /// [`dense_layer`] for an input split in two parts and an optional residual (see
+    /// [`super::dense_fused`]).
+    pub(super) fn dense_split(
+        n: usize,
+        layer: &Layer,
+        x: &super::FusedInput<'_>,
+        out: &mut [f32],
+    ) -> bool {
         let (k, c) = (layer.inputs, layer.outputs);
+        let k2 = k.saturating_sub(x.k1);
         if k == 0
-            || input.len() < n * k
+            || x.k1 > k
+            || x.a.len() < n * x.k1
+            || x.a2.len() < n * k2
+            || !(x.residual.is_empty() || x.residual.len() >= n * c)
             || out.len() < n * c
             || layer.weights.len() < k * c
             || layer.bias.len() < c
@@ -232,12 +316,19 @@ mod tiles {
             let p = x86::Panel {
                 n,
                 k,
+                k1: x.k1,
                 cols: c,
-                a: input.as_ptr(),
+                a: x.a.as_ptr(),
+                a2: x.a2.as_ptr(),
                 w: layer.weights.as_ptr(),
                 bias: layer.bias.as_ptr(),
+                res: if x.residual.is_empty() {
+                    std::ptr::null()
+                } else {
+                    x.residual.as_ptr()
+                },
                 out: out.as_mut_ptr(),
-                relu,
+                relu: x.relu,
             };
             // SAFETY: the CPU has the features each function is compiled for, the slice
             // lengths were checked above, and each call's column panel divides `c`.
@@ -262,7 +353,7 @@ mod tiles {
                 }
             }
         }
-        let _ = (n, input, relu, out);
+        let _ = (n, x, out);
         false
     }
 
@@ -270,47 +361,73 @@ mod tiles {
     pub(super) mod x86 {
         use std::arch::x86_64::*;
 
-        /// One layer's operands as raw pointers (lengths checked by the caller).
+        /// One layer's operands as raw pointers (lengths checked by the caller): input
+        /// columns `0..k1` of row r at `a[r · k1..]`, columns `k1..k` at `a2[r · (k −
+        /// k1)..]`; `res` (n × cols) is added after the bias unless null.
         pub(in super::super) struct Panel {
             pub n: usize,
             pub k: usize,
+            pub k1: usize,
             pub cols: usize,
             pub a: *const f32,
+            pub a2: *const f32,
             pub w: *const f32,
             pub bias: *const f32,
+            pub res: *const f32,
             pub out: *mut f32,
             pub relu: bool,
+        }
+
+        /// Rows `r0..` of the panel in tiles of R, then the remainder in tiles of 4, 2
+        /// and 1 rows (each row's arithmetic is the same in any tile).
+        macro_rules! row_tiles {
+            ($p:expr, $c0:expr, $tile:ident, $r:ident, $v:ident) => {{
+                let mut r0 = 0;
+                while r0 + $r <= $p.n {
+                    $tile::<$r, $v>($p, r0, $c0);
+                    r0 += $r;
+                }
+                while r0 + 4 <= $p.n {
+                    $tile::<4, $v>($p, r0, $c0);
+                    r0 += 4;
+                }
+                while r0 + 2 <= $p.n {
+                    $tile::<2, $v>($p, r0, $c0);
+                    r0 += 2;
+                }
+                while r0 < $p.n {
+                    $tile::<1, $v>($p, r0, $c0);
+                    r0 += 1;
+                }
+            }};
         }
 
         /// Tiles of R rows × 16·V columns in zmm registers.
         #[target_feature(enable = "avx512f")]
         pub(in super::super) unsafe fn avx512<const R: usize, const V: usize>(p: &Panel) {
             for c0 in (0..p.cols).step_by(16 * V) {
-                let mut r0 = 0;
-                while r0 + R <= p.n {
-                    tile512::<R, V>(p, r0, c0);
-                    r0 += R;
-                }
-                while r0 < p.n {
-                    tile512::<1, V>(p, r0, c0);
-                    r0 += 1;
-                }
+                row_tiles!(p, c0, tile512, R, V);
             }
         }
 
         #[inline(always)]
         unsafe fn tile512<const R: usize, const V: usize>(p: &Panel, r0: usize, c0: usize) {
             let mut acc = [[_mm512_setzero_ps(); V]; R];
-            for i in 0..p.k {
-                let wp = p.w.add(i * p.cols + c0);
-                let mut wv = [_mm512_setzero_ps(); V];
-                for (v, w) in wv.iter_mut().enumerate() {
-                    *w = _mm512_loadu_ps(wp.add(16 * v));
-                }
-                for (r, acc_r) in acc.iter_mut().enumerate() {
-                    let av = _mm512_set1_ps(*p.a.add((r0 + r) * p.k + i));
-                    for (x, w) in acc_r.iter_mut().zip(&wv) {
-                        *x = _mm512_fmadd_ps(av, *w, *x);
+            let k2 = p.k - p.k1;
+            // The input's two parts, one after the other: i over 0..k1 from `a`, then
+            // over k1..k from `a2`.
+            for (part, width, first) in [(p.a, p.k1, 0), (p.a2, k2, p.k1)] {
+                for j in 0..width {
+                    let wp = p.w.add((first + j) * p.cols + c0);
+                    let mut wv = [_mm512_setzero_ps(); V];
+                    for (v, w) in wv.iter_mut().enumerate() {
+                        *w = _mm512_loadu_ps(wp.add(16 * v));
+                    }
+                    for (r, acc_r) in acc.iter_mut().enumerate() {
+                        let av = _mm512_set1_ps(*part.add((r0 + r) * width + j));
+                        for (x, w) in acc_r.iter_mut().zip(&wv) {
+                            *x = _mm512_fmadd_ps(av, *w, *x);
+                        }
                     }
                 }
             }
@@ -318,11 +435,15 @@ mod tiles {
             for v in 0..V {
                 let b = _mm512_loadu_ps(p.bias.add(c0 + 16 * v));
                 for (r, acc_r) in acc.iter().enumerate() {
+                    let at = (r0 + r) * p.cols + c0 + 16 * v;
                     let mut z = _mm512_add_ps(acc_r[v], b);
                     if p.relu {
                         z = _mm512_max_ps(z, zero);
                     }
-                    _mm512_storeu_ps(p.out.add((r0 + r) * p.cols + c0 + 16 * v), z);
+                    if !p.res.is_null() {
+                        z = _mm512_add_ps(z, _mm512_loadu_ps(p.res.add(at)));
+                    }
+                    _mm512_storeu_ps(p.out.add(at), z);
                 }
             }
         }
@@ -331,31 +452,28 @@ mod tiles {
         #[target_feature(enable = "avx2,fma")]
         pub(in super::super) unsafe fn avx2<const R: usize, const V: usize>(p: &Panel) {
             for c0 in (0..p.cols).step_by(8 * V) {
-                let mut r0 = 0;
-                while r0 + R <= p.n {
-                    tile256::<R, V>(p, r0, c0);
-                    r0 += R;
-                }
-                while r0 < p.n {
-                    tile256::<1, V>(p, r0, c0);
-                    r0 += 1;
-                }
+                row_tiles!(p, c0, tile256, R, V);
             }
         }
 
         #[inline(always)]
         unsafe fn tile256<const R: usize, const V: usize>(p: &Panel, r0: usize, c0: usize) {
             let mut acc = [[_mm256_setzero_ps(); V]; R];
-            for i in 0..p.k {
-                let wp = p.w.add(i * p.cols + c0);
-                let mut wv = [_mm256_setzero_ps(); V];
-                for (v, w) in wv.iter_mut().enumerate() {
-                    *w = _mm256_loadu_ps(wp.add(8 * v));
-                }
-                for (r, acc_r) in acc.iter_mut().enumerate() {
-                    let av = _mm256_set1_ps(*p.a.add((r0 + r) * p.k + i));
-                    for (x, w) in acc_r.iter_mut().zip(&wv) {
-                        *x = _mm256_fmadd_ps(av, *w, *x);
+            let k2 = p.k - p.k1;
+            // The input's two parts, one after the other: i over 0..k1 from `a`, then
+            // over k1..k from `a2`.
+            for (part, width, first) in [(p.a, p.k1, 0), (p.a2, k2, p.k1)] {
+                for j in 0..width {
+                    let wp = p.w.add((first + j) * p.cols + c0);
+                    let mut wv = [_mm256_setzero_ps(); V];
+                    for (v, w) in wv.iter_mut().enumerate() {
+                        *w = _mm256_loadu_ps(wp.add(8 * v));
+                    }
+                    for (r, acc_r) in acc.iter_mut().enumerate() {
+                        let av = _mm256_set1_ps(*part.add((r0 + r) * width + j));
+                        for (x, w) in acc_r.iter_mut().zip(&wv) {
+                            *x = _mm256_fmadd_ps(av, *w, *x);
+                        }
                     }
                 }
             }
@@ -363,11 +481,15 @@ mod tiles {
             for v in 0..V {
                 let b = _mm256_loadu_ps(p.bias.add(c0 + 8 * v));
                 for (r, acc_r) in acc.iter().enumerate() {
+                    let at = (r0 + r) * p.cols + c0 + 8 * v;
                     let mut z = _mm256_add_ps(acc_r[v], b);
                     if p.relu {
                         z = _mm256_max_ps(z, zero);
                     }
-                    _mm256_storeu_ps(p.out.add((r0 + r) * p.cols + c0 + 8 * v), z);
+                    if !p.res.is_null() {
+                        z = _mm256_add_ps(z, _mm256_loadu_ps(p.res.add(at)));
+                    }
+                    _mm256_storeu_ps(p.out.add(at), z);
                 }
             }
         }
@@ -782,10 +904,13 @@ mod tests {
                     let p = tiles::x86::Panel {
                         n,
                         k,
+                        k1: k,
                         cols: c,
                         a: input.as_ptr(),
+                        a2: std::ptr::null(),
                         w: l.weights.as_ptr(),
                         bias: l.bias.as_ptr(),
+                        res: std::ptr::null(),
                         out: out.as_mut_ptr(),
                         relu,
                     };

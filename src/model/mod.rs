@@ -10,7 +10,7 @@ pub mod mlp;
 pub mod train;
 
 pub use data::{DataError, Transitions};
-pub use dynamics::{Dynamics, DynamicsModel, Normalizer};
+pub use dynamics::{Dynamics, DynamicsModel, MlpStep, Normalizer};
 pub use file::{file_sha256, load, load_with_meta, save, ModelMeta};
 pub use mlp::{Mlp, WeightInit, Workspace};
 pub use train::{train, TrainConfig, TrainError, TrainReport};

@@ -16,10 +16,10 @@ use rand::{RngCore, SeedableRng};
 use rand_distr::{Distribution, StandardNormal};
 use rand_pcg::Pcg64Mcg;
 
-use super::population::{Population, Sampler};
+use super::population::{Lanes, Population, Sampler};
+use super::rollout::Folded;
 use super::{
     argmin_finite, check_dims, Bounds, Dynamics, Fallback, PerDim, Plan, PlanError, Planner,
-    Rollout,
 };
 use crate::cost::Cost;
 
@@ -32,14 +32,16 @@ struct Gaussian<'a> {
 
 impl Sampler for Gaussian<'_> {
     #[inline(always)]
-    fn sample(&self, rng: &mut Pcg64Mcg, t: usize, row: &mut [f32]) {
-        let m = row.len();
+    fn fill(&self, rng: &mut Lanes, t: usize, rows: &mut [f32]) {
+        let m = self.bounds.dim();
         let (mean, sd) = (&self.mean[t * m..(t + 1) * m], &self.sd[t * m..(t + 1) * m]);
-        for ((u, mu), sd) in row.iter_mut().zip(mean).zip(sd) {
-            let z: f32 = StandardNormal.sample(rng);
-            *u = mu + sd * z;
+        for row in rows.chunks_exact_mut(m) {
+            for ((u, mu), sd) in row.iter_mut().zip(mean).zip(sd) {
+                let z: f32 = StandardNormal.sample(rng);
+                *u = mu + sd * z;
+            }
         }
-        self.bounds.clamp_rows(row);
+        self.bounds.clamp_rows(rows);
     }
 }
 
@@ -82,8 +84,10 @@ pub struct Cem {
     /// Whether `mean` holds a previous solution to shift.
     warm: bool,
     population: Population,
+    folded: Folded,
     order: Vec<usize>,
-    rollout: Rollout,
+    /// The elites' sequences of the current iteration, e × H × m.
+    elite_seqs: Vec<f32>,
     one_cost: Vec<f32>,
 }
 
@@ -129,7 +133,8 @@ impl Cem {
             warm: false,
             population: Population::new(p.samples, h, m, threads),
             order: (0..p.samples).collect(),
-            rollout: Rollout::default(),
+            elite_seqs: vec![0.0; p.elites * h * m],
+            folded: Folded::default(),
             one_cost: vec![0.0; 1],
             bounds,
         };
@@ -178,6 +183,7 @@ impl Planner for Cem {
         for t in 0..h {
             self.var[t * m..(t + 1) * m].copy_from_slice(&self.init_var);
         }
+        let model = self.folded.load(model);
         let mut best: Option<(f32, usize)> = None;
         for _ in 0..self.iterations {
             // Sample: u = mean + sqrt(var) · N(0, 1), clipped to the bounds; roll out.
@@ -198,42 +204,44 @@ impl Planner for Cem {
                 break;
             };
             best = Some((costs[j], j));
-            // Elites: the e cheapest (infinite costs sort last).
+            // Elites: the e cheapest (infinite costs sort last), the finite ones kept.
             self.order.clear();
             self.order.extend(0..k);
             if e < k {
                 self.order
                     .select_nth_unstable_by(e - 1, |a, b| costs[*a].total_cmp(&costs[*b]));
             }
-            let elites = &self.order[..e];
-            let n_finite = elites.iter().filter(|&&i| costs[i].is_finite()).count();
-            if n_finite == 0 {
+            self.order.truncate(e);
+            self.order.retain(|&i| costs[i].is_finite());
+            let n_elites = self.order.len();
+            if n_elites == 0 {
                 break;
             }
+            let hm = h * m;
+            for (&i, seq) in self.order.iter().zip(self.elite_seqs.chunks_exact_mut(hm)) {
+                pop.sequence(i, seq);
+            }
+            let elites = &self.elite_seqs[..n_elites * hm];
             // Refit: the elites' mean and (population) variance per step and dimension.
-            let inv = 1.0 / n_finite as f32;
-            for t in 0..h {
-                for d in 0..m {
-                    let at = |i: usize| pop.action(i, t)[d];
-                    let finite = elites.iter().filter(|&&i| costs[i].is_finite());
-                    let mu = finite.clone().map(|&i| at(i)).sum::<f32>() * inv;
-                    let var = finite
-                        .map(|&i| {
-                            let dv = at(i) - mu;
-                            dv * dv
-                        })
-                        .sum::<f32>()
-                        * inv;
-                    let a = self.alpha;
-                    self.mean[t * m + d] = a * self.mean[t * m + d] + (1.0 - a) * mu;
-                    self.var[t * m + d] = a * self.var[t * m + d] + (1.0 - a) * var;
-                }
+            let inv = 1.0 / n_elites as f32;
+            for i in 0..hm {
+                let mu = elites.iter().skip(i).step_by(hm).sum::<f32>() * inv;
+                let var = elites
+                    .iter()
+                    .skip(i)
+                    .step_by(hm)
+                    .map(|u| (u - mu) * (u - mu))
+                    .sum::<f32>()
+                    * inv;
+                let a = self.alpha;
+                self.mean[i] = a * self.mean[i] + (1.0 - a) * mu;
+                self.var[i] = a * self.var[i] + (1.0 - a) * var;
             }
         }
         self.bounds.clamp_rows(&mut self.mean);
         // Score the mean itself: its cost is the plan's predicted cost.
-        self.rollout
-            .costs(model, cost, x0, &self.mean, 1, h, m, &mut self.one_cost);
+        let scratch = self.population.scratch();
+        model.costs(cost, x0, &self.mean, 1, h, m, &mut self.one_cost, scratch);
         self.warm = true;
         let mean_cost = self.one_cost[0];
         if mean_cost.is_finite() {
@@ -245,11 +253,15 @@ impl Planner for Cem {
         }
         match best {
             // The mean is not finite but the last iteration's best sample was: use it.
-            Some((c, j)) if self.iterations > 0 => Ok(Plan {
-                action: self.population.action(j, 0).to_vec(),
-                predicted_cost: c,
-                fallback: None,
-            }),
+            Some((c, j)) if self.iterations > 0 => {
+                let mut action = vec![0.0; m];
+                self.population.first_action(j, &mut action);
+                Ok(Plan {
+                    action,
+                    predicted_cost: c,
+                    fallback: None,
+                })
+            }
             _ => {
                 self.reset();
                 Ok(self.bounds.fallback(Fallback::NonFiniteCost))

@@ -15,15 +15,16 @@
 
 pub mod cem;
 pub mod gradient;
+mod pool;
 mod population;
 pub mod random_shooting;
+mod rollout;
 
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use crate::cost::Cost;
 pub use crate::model::Dynamics;
-use crate::model::Workspace;
 
 pub use cem::Cem;
 pub use gradient::GradientDescent;
@@ -412,56 +413,6 @@ pub(crate) fn check_dims(
         }
     }
     Ok(())
-}
-
-/// Rollout buffers for a population of K sequences, reused across calls.
-#[derive(Debug, Default)]
-pub(crate) struct Rollout {
-    xs: Vec<f32>,
-    x_next: Vec<f32>,
-    stage: Vec<f32>,
-    ws: Workspace,
-}
-
-impl Rollout {
-    /// Total cost V of each of K sequences into `costs` (K); `seqs` is laid out step
-    /// major, `seqs[(t · K + j) · m + d]`, so each step's actions are one contiguous batch.
-    /// Non-finite totals become +inf.
-    #[allow(clippy::too_many_arguments)]
-    pub(crate) fn costs(
-        &mut self,
-        model: &dyn Dynamics,
-        cost: &Cost,
-        x0: &[f32],
-        seqs: &[f32],
-        k: usize,
-        horizon: usize,
-        m: usize,
-        costs: &mut [f32],
-    ) {
-        let s = x0.len();
-        self.xs.clear();
-        for _ in 0..k {
-            self.xs.extend_from_slice(x0);
-        }
-        self.x_next.resize(k * s, 0.0);
-        self.stage.resize(k, 0.0);
-        costs[..k].fill(0.0);
-        for t in 0..horizon {
-            let us = &seqs[t * k * m..(t + 1) * k * m];
-            model.step(&self.xs, us, k, &mut self.x_next, &mut self.ws);
-            cost.stage_batch(&self.x_next, us, k, &mut self.stage);
-            for (c, st) in costs.iter_mut().zip(&self.stage) {
-                *c += st;
-            }
-            std::mem::swap(&mut self.xs, &mut self.x_next);
-        }
-        for c in costs[..k].iter_mut() {
-            if !c.is_finite() {
-                *c = f32::INFINITY;
-            }
-        }
-    }
 }
 
 /// Index of the smallest finite cost, if any.

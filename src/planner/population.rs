@@ -1,64 +1,150 @@
 //! The population of K action sequences that random shooting and CEM evaluate: sampled,
 //! clamped and rolled out through the model with the stage cost summed in the same pass,
-//! one batched matrix product per layer and horizon step.
+//! one batched matrix product per layer and horizon step (see [`super::rollout`]).
 //!
-//! The K sequences are cut into fixed blocks of rows that depend on K only. Each block
-//! draws its samples from its own stream (seeded from the call's seed and the block's
-//! index) and is rolled out on its own, so a block's numbers do not depend on which thread
-//! computes it: with `threads > 1` the blocks are split across scoped threads and the
-//! results are the same, bit for bit, as with one. Every buffer is owned here and reused
-//! across calls; after the first call nothing allocates on one thread (with more, the
-//! scoped threads and their queue of the blocks are made per call: about 25 µs on this
-//! machine, measured, against a 1–3 ms rollout).
+//! The K sequences are cut into fixed blocks of [`BLOCK_ROWS`] rows (the last one
+//! shorter), small enough that a block's states, activations and the weights stay in L1
+//! through all H steps. Each block draws its samples from its own stream (seeded from the
+//! call's seed and the block's index) and is rolled out on its own, so a block's numbers
+//! do not depend on which thread computes it: with `threads > 1` the threads of the
+//! planner's [`Pool`] take the next untaken block until none is left, and the results are
+//! the same, bit for bit, as with one. Every buffer is owned here and reused across calls;
+//! after the first call nothing allocates.
 
 use std::sync::atomic::{AtomicUsize, Ordering};
-use std::sync::Mutex;
+use std::sync::{Mutex, MutexGuard};
 
-use rand::{RngCore, SeedableRng};
-use rand_pcg::Pcg64Mcg;
+use rand::{Error as RandError, RngCore};
 
-use super::{Dynamics, Rollout};
+use super::pool::Pool;
+use super::rollout::{Scratch, StepModel};
 use crate::cost::Cost;
 use crate::model::mlp::with_wide_vectors;
 
-/// Fewest rows per block: below this a block's product is too thin to be worth a thread.
-const MIN_BLOCK_ROWS: usize = 64;
-/// Most blocks per population (enough to share among a few cores).
-const MAX_BLOCKS: usize = 8;
+/// Rows per block: 48 rows' states, hidden activations and next states (≈ 24 KB for the
+/// insertion model) stay in L1 with the weights, and 48 is a multiple of the tiled
+/// kernel's 6 and 12 row tiles.
+pub(crate) const BLOCK_ROWS: usize = 48;
 
-/// A sampler writes one action row (m values) for horizon step `t` from `rng`, finite
-/// and within the planner's bounds.
+/// Lanes of the sampling generator: one 512-bit vector of 32-bit words.
+pub(crate) const LANES: usize = 16;
+
+/// A sampler writes the actions of horizon step `t` for a batch of rows (`rows` holds
+/// n × m values), finite and within the planner's bounds.
 pub(crate) trait Sampler: Sync {
-    /// Fills `row` with the action of step `t`.
-    fn sample(&self, rng: &mut Pcg64Mcg, t: usize, row: &mut [f32]);
+    /// Fills `rows` with the actions of step `t`.
+    fn fill(&self, rng: &mut Lanes, t: usize, rows: &mut [f32]);
 }
 
-/// One block of sequences and its rollout buffers.
+/// Sixteen xoshiro128++ generators side by side (Blackman and Vigna 2018), stepped
+/// together so that the compiler keeps each of the four state words in one vector
+/// register: one step gives 16 independent 32-bit words.
+#[derive(Clone, Debug)]
+pub(crate) struct Lanes {
+    s: [[u32; LANES]; 4],
+    /// Words of the last step not yet handed out by [`RngCore`].
+    buf: [u32; LANES],
+    used: usize,
+}
+
+impl Lanes {
+    /// Sixteen streams seeded from `seed` through SplitMix64.
+    pub(crate) fn new(seed: u64) -> Lanes {
+        let mut z = seed;
+        let mut next = || {
+            z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
+            let mut x = z;
+            x = (x ^ (x >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+            x = (x ^ (x >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+            x ^ (x >> 31)
+        };
+        let mut s = [[0u32; LANES]; 4];
+        // Lane by lane across the four state words.
+        #[allow(clippy::needless_range_loop)]
+        for l in 0..LANES {
+            let (a, b) = (next(), next());
+            s[0][l] = a as u32;
+            s[1][l] = (a >> 32) as u32;
+            s[2][l] = b as u32;
+            // xoshiro's state must not be all zero.
+            s[3][l] = ((b >> 32) as u32) | u32::from(a == 0 && b >> 32 == 0);
+        }
+        Lanes {
+            s,
+            buf: [0; LANES],
+            used: LANES,
+        }
+    }
+
+    /// One step of every lane.
+    #[inline(always)]
+    pub(crate) fn next_words(&mut self) -> [u32; LANES] {
+        let [s0, s1, s2, s3] = &mut self.s;
+        let mut out = [0u32; LANES];
+        for l in 0..LANES {
+            out[l] = s0[l].wrapping_add(s3[l]).rotate_left(7).wrapping_add(s0[l]);
+            let t = s1[l] << 9;
+            s2[l] ^= s0[l];
+            s3[l] ^= s1[l];
+            s1[l] ^= s2[l];
+            s0[l] ^= s3[l];
+            s2[l] ^= t;
+            s3[l] = s3[l].rotate_left(11);
+        }
+        out
+    }
+
+    /// Sixteen uniform samples in [0, 1), from the top 24 bits of each word.
+    #[inline(always)]
+    pub(crate) fn next_unit(&mut self) -> [f32; LANES] {
+        const SCALE: f32 = 1.0 / (1u32 << 24) as f32;
+        let w = self.next_words();
+        let mut out = [0f32; LANES];
+        for l in 0..LANES {
+            // Through i32: the signed conversion is one vector instruction everywhere.
+            out[l] = ((w[l] >> 8) as i32) as f32 * SCALE;
+        }
+        out
+    }
+}
+
+/// One word at a time, for samplers that draw through `rand`'s distributions.
+impl RngCore for Lanes {
+    fn next_u32(&mut self) -> u32 {
+        if self.used == LANES {
+            self.buf = self.next_words();
+            self.used = 0;
+        }
+        self.used += 1;
+        self.buf[self.used - 1]
+    }
+
+    fn next_u64(&mut self) -> u64 {
+        u64::from(self.next_u32()) | (u64::from(self.next_u32()) << 32)
+    }
+
+    fn fill_bytes(&mut self, dest: &mut [u8]) {
+        for chunk in dest.chunks_mut(4) {
+            let w = self.next_u32().to_le_bytes();
+            chunk.copy_from_slice(&w[..chunk.len()]);
+        }
+    }
+
+    fn try_fill_bytes(&mut self, dest: &mut [u8]) -> Result<(), RandError> {
+        self.fill_bytes(dest);
+        Ok(())
+    }
+}
+
+/// One block of sequences.
 #[derive(Debug)]
 struct Block {
-    /// Index of the block's first sequence in the population.
-    start: usize,
     /// Sequences in the block.
     len: usize,
     /// Actions, step major: `seqs[(t · len + j) · m + d]`.
     seqs: Vec<f32>,
     /// Total cost V of each sequence.
     costs: Vec<f32>,
-    rollout: Rollout,
-}
-
-impl Block {
-    /// Draws the block's sequences from the stream of `seed` and block index `b`.
-    #[inline(always)]
-    fn sample<S: Sampler>(&mut self, seed: u64, b: usize, h: usize, m: usize, sampler: &S) {
-        let mut rng = Pcg64Mcg::seed_from_u64(block_seed(seed, b));
-        for t in 0..h {
-            let rows = &mut self.seqs[t * self.len * m..(t + 1) * self.len * m];
-            for row in rows.chunks_exact_mut(m) {
-                sampler.sample(&mut rng, t, row);
-            }
-        }
-    }
 }
 
 /// K sequences of H actions of dimension m, in blocks.
@@ -66,8 +152,10 @@ impl Block {
 pub(crate) struct Population {
     horizon: usize,
     m: usize,
-    threads: usize,
-    blocks: Vec<Block>,
+    blocks: Vec<Mutex<Block>>,
+    /// Rollout buffers, one per thread of the pool.
+    scratch: Vec<Mutex<Scratch>>,
+    pool: Pool,
     /// All K costs, gathered from the blocks after a rollout.
     costs: Vec<f32>,
 }
@@ -78,93 +166,89 @@ fn block_seed(seed: u64, block: usize) -> u64 {
     seed.wrapping_add((block as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15))
 }
 
+fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 impl Population {
     /// A population of `k` sequences over `horizon` steps of `m` actions, evaluated on up
     /// to `threads` threads.
     pub(crate) fn new(k: usize, horizon: usize, m: usize, threads: usize) -> Population {
-        let n_blocks = k.div_ceil(MIN_BLOCK_ROWS).clamp(1, MAX_BLOCKS);
-        let base = k / n_blocks;
-        let extra = k % n_blocks;
-        let mut blocks = Vec::with_capacity(n_blocks);
-        let mut start = 0;
-        for b in 0..n_blocks {
-            let len = base + usize::from(b < extra);
-            blocks.push(Block {
-                start,
-                len,
-                seqs: vec![0.0; horizon * len * m],
-                costs: vec![0.0; len],
-                rollout: Rollout::default(),
-            });
-            start += len;
-        }
+        let n_blocks = k.div_ceil(BLOCK_ROWS).max(1);
+        let blocks: Vec<Mutex<Block>> = (0..n_blocks)
+            .map(|b| {
+                let len = BLOCK_ROWS.min(k - (b * BLOCK_ROWS).min(k));
+                Mutex::new(Block {
+                    len,
+                    seqs: vec![0.0; horizon * len * m],
+                    costs: vec![0.0; len],
+                })
+            })
+            .collect();
+        let pool = Pool::new(threads.clamp(1, n_blocks));
         Population {
             horizon,
             m,
-            threads: threads.max(1),
+            scratch: (0..pool.threads())
+                .map(|_| Mutex::new(Scratch::default()))
+                .collect(),
             blocks,
+            pool,
             costs: vec![0.0; k],
         }
     }
 
     /// Samples every sequence with `sampler` (block b from the stream of `seed` and b) and
-    /// rolls them out from `x0`; afterwards
-    /// [`Population::costs`] holds each sequence's V (+inf when not finite).
+    /// rolls them out from `x0` through `model`; afterwards [`Population::costs`] holds
+    /// each sequence's V (+inf when not finite).
     pub(crate) fn sample_and_evaluate<S: Sampler>(
         &mut self,
-        model: &dyn Dynamics,
+        model: StepModel<'_>,
         cost: &Cost,
         x0: &[f32],
         seed: u64,
         sampler: &S,
     ) {
         let (h, m) = (self.horizon, self.m);
-        let work = |b: usize, block: &mut Block| {
-            with_wide_vectors(
-                #[inline(always)]
-                || block.sample(seed, b, h, m, sampler),
-            );
-            block.rollout.costs(
-                model,
-                cost,
-                x0,
-                &block.seqs,
-                block.len,
-                h,
-                m,
-                &mut block.costs,
-            );
-        };
-        let threads = self.threads.min(self.blocks.len());
-        if threads <= 1 {
-            for (b, block) in self.blocks.iter_mut().enumerate() {
-                work(b, block);
+        let next = AtomicUsize::new(0);
+        let (blocks, scratch) = (&self.blocks, &self.scratch);
+        // Each thread takes the next untaken block until none is left, so a thread that
+        // the OS holds back (a busy machine) does not hold the plan back. Which thread
+        // computes a block does not change its numbers.
+        let job = |thread: usize| {
+            let mut sc = lock(&scratch[thread]);
+            loop {
+                let b = next.fetch_add(1, Ordering::Relaxed);
+                let Some(cell) = blocks.get(b) else { break };
+                let block = &mut *lock(cell);
+                with_wide_vectors(
+                    #[inline(always)]
+                    || {
+                        let mut rng = Lanes::new(block_seed(seed, b));
+                        let n = block.len;
+                        for (t, rows) in block.seqs.chunks_exact_mut(n * m).enumerate() {
+                            sampler.fill(&mut rng, t, rows);
+                        }
+                    },
+                );
+                model.costs(
+                    cost,
+                    x0,
+                    &block.seqs,
+                    block.len,
+                    h,
+                    m,
+                    &mut block.costs,
+                    &mut sc,
+                );
             }
-        } else {
-            // Each thread takes the next untaken block until none is left, so a thread
-            // that the OS holds back (a busy machine) does not hold the plan back. Which
-            // thread computes a block does not change its numbers.
-            let queue: Vec<Mutex<(usize, &mut Block)>> =
-                self.blocks.iter_mut().enumerate().map(Mutex::new).collect();
-            let next = AtomicUsize::new(0);
-            let drain = || loop {
-                let i = next.fetch_add(1, Ordering::Relaxed);
-                let Some(cell) = queue.get(i) else { break };
-                // Only this thread ever locks block i (the counter hands it out once).
-                if let Ok(mut guard) = cell.lock() {
-                    let (b, block) = &mut *guard;
-                    work(*b, block);
-                }
-            };
-            std::thread::scope(|scope| {
-                for _ in 1..threads {
-                    scope.spawn(drain);
-                }
-                drain();
-            });
-        }
-        for block in &self.blocks {
-            self.costs[block.start..block.start + block.len].copy_from_slice(&block.costs);
+        };
+        self.pool.run(&job);
+        let mut start = 0;
+        for cell in &mut self.blocks {
+            let block = cell.get_mut().unwrap_or_else(|e| e.into_inner());
+            self.costs[start..start + block.len].copy_from_slice(&block.costs);
+            start += block.len;
         }
     }
 
@@ -173,28 +257,57 @@ impl Population {
         &self.costs
     }
 
-    /// The action of sequence `j` at step `t` (m values).
-    pub(crate) fn action(&self, j: usize, t: usize) -> &[f32] {
-        let b = self.block_of(j);
-        let block = &self.blocks[b];
-        let i = t * block.len + (j - block.start);
-        &block.seqs[i * self.m..(i + 1) * self.m]
+    /// Copies sequence `j` (H × m, step major) into `out`.
+    pub(crate) fn sequence(&mut self, j: usize, out: &mut [f32]) {
+        let m = self.m;
+        let Some(cell) = self.blocks.get_mut(j / BLOCK_ROWS) else {
+            return;
+        };
+        let block = cell.get_mut().unwrap_or_else(|e| e.into_inner());
+        let r = j % BLOCK_ROWS;
+        for (t, dst) in out.chunks_exact_mut(m).take(self.horizon).enumerate() {
+            let i = t * block.len + r;
+            dst.copy_from_slice(&block.seqs[i * m..(i + 1) * m]);
+        }
     }
 
-    fn block_of(&self, j: usize) -> usize {
-        self.blocks
-            .partition_point(|block| block.start + block.len <= j)
-            .min(self.blocks.len() - 1)
+    /// Copies the first action of sequence `j` (m values) into `out`.
+    pub(crate) fn first_action(&mut self, j: usize, out: &mut [f32]) {
+        let m = self.m;
+        if let Some(cell) = self.blocks.get_mut(j / BLOCK_ROWS) {
+            let block = cell.get_mut().unwrap_or_else(|e| e.into_inner());
+            let r = j % BLOCK_ROWS;
+            out[..m].copy_from_slice(&block.seqs[r * m..(r + 1) * m]);
+        }
+    }
+
+    /// Rollout buffers of the calling thread, for rollouts outside the population.
+    pub(crate) fn scratch(&mut self) -> &mut Scratch {
+        self.scratch[0].get_mut().unwrap_or_else(|e| e.into_inner())
     }
 }
 
-/// Uniform samples in [0, 1) from one 64-bit draw per pair (two 24-bit mantissas), half
-/// the generator calls of one draw per value.
-pub(crate) fn uniform_pair(rng: &mut Pcg64Mcg) -> (f32, f32) {
-    const SCALE: f32 = 1.0 / (1u32 << 24) as f32;
-    let r = rng.next_u64();
-    (
-        ((r >> 40) as u32) as f32 * SCALE,
-        (((r >> 8) & 0xFF_FFFF) as u32) as f32 * SCALE,
-    )
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn lanes_are_uniform_and_differ() {
+        let mut rng = Lanes::new(3);
+        let mut sum = [0f64; LANES];
+        let n = 4000;
+        for _ in 0..n {
+            let u = rng.next_unit();
+            for (s, v) in sum.iter_mut().zip(u) {
+                assert!((0.0..1.0).contains(&v));
+                *s += f64::from(v);
+            }
+        }
+        for s in sum {
+            assert!((s / n as f64 - 0.5).abs() < 0.03, "{}", s / n as f64);
+        }
+        let (a, b) = (Lanes::new(3).next_words(), Lanes::new(4).next_words());
+        assert_ne!(a, b);
+        assert!(a.iter().skip(1).any(|w| *w != a[0]));
+    }
 }

@@ -8,13 +8,16 @@
 use rand::{RngCore, SeedableRng};
 use rand_pcg::Pcg64Mcg;
 
-use super::population::{uniform_pair, Population, Sampler};
+use super::population::{Lanes, Population, Sampler, LANES};
+use super::rollout::Folded;
 use super::{
     argmin_finite, check_dims, Bounds, Dynamics, Fallback, PerDim, Plan, PlanError, Planner,
 };
 use crate::cost::Cost;
 
-/// Uniform sampling in `[lo, lo + width]` per action dimension (within the bounds).
+/// Uniform sampling in `[lo, lo + width]` per action dimension (within the bounds). The
+/// three are stored repeated over [`LANES`] rows (`lo[r · m + d] = lo_d`), so that a
+/// batch of rows is filled [`LANES`] values at a time by plain vector arithmetic.
 #[derive(Debug)]
 struct Uniform {
     lo: Vec<f32>,
@@ -22,16 +25,53 @@ struct Uniform {
     hi: Vec<f32>,
 }
 
+impl Uniform {
+    /// `lo + width · r`, kept at most `hi` (`min` guards the rounding against passing hi).
+    #[inline(always)]
+    fn map(out: &mut [f32], r: &[f32], lo: &[f32], width: &[f32], hi: &[f32]) {
+        for ((((u, r), lo), width), hi) in out.iter_mut().zip(r).zip(lo).zip(width).zip(hi) {
+            let v = lo + width * r;
+            *u = if v > *hi { *hi } else { v };
+        }
+    }
+}
+
 impl Sampler for Uniform {
     #[inline(always)]
-    fn sample(&self, rng: &mut Pcg64Mcg, _t: usize, row: &mut [f32]) {
-        for (d, pair) in row.chunks_mut(2).enumerate() {
-            let (a, b) = uniform_pair(rng);
-            for (j, (u, r)) in pair.iter_mut().zip([a, b]).enumerate() {
-                let i = 2 * d + j;
-                // `min` guards the rounding of lo + width · r against passing hi.
-                *u = (self.lo[i] + self.width[i] * r).min(self.hi[i]);
+    fn fill(&self, rng: &mut Lanes, _t: usize, rows: &mut [f32]) {
+        let mut groups = rows.chunks_exact_mut(self.lo.len());
+        for group in &mut groups {
+            let pattern = self
+                .lo
+                .chunks_exact(LANES)
+                .zip(self.width.chunks_exact(LANES));
+            for ((out, (lo, width)), hi) in group
+                .chunks_exact_mut(LANES)
+                .zip(pattern)
+                .zip(self.hi.chunks_exact(LANES))
+            {
+                // Into a local first: the output cannot alias the bounds, so the whole
+                // row of LANES values is computed as one vector.
+                let r = rng.next_unit();
+                let mut u = [0f32; LANES];
+                for l in 0..LANES {
+                    let v = lo[l] + width[l] * r[l];
+                    u[l] = if v > hi[l] { hi[l] } else { v };
+                }
+                out.copy_from_slice(&u);
             }
+        }
+        // The last rows, fewer than LANES, from whole draws of LANES values.
+        for (i, out) in groups.into_remainder().chunks_mut(LANES).enumerate() {
+            let at = i * LANES..i * LANES + out.len();
+            let r = rng.next_unit();
+            Self::map(
+                out,
+                &r,
+                &self.lo[at.clone()],
+                &self.width[at.clone()],
+                &self.hi[at],
+            );
         }
     }
 }
@@ -45,6 +85,7 @@ pub struct RandomShooting {
     horizon: usize,
     rng: Pcg64Mcg,
     population: Population,
+    folded: Folded,
 }
 
 impl RandomShooting {
@@ -78,18 +119,19 @@ impl RandomShooting {
                 sample_hi[d] = r[d].clamp(bounds.lo[d], bounds.hi[d]);
             }
         }
-        let width = sample_hi
+        let width: Vec<f32> = sample_hi
             .iter()
             .zip(&sample_lo)
             .map(|(h, l)| h - l)
             .collect();
         Ok(RandomShooting {
             population: Population::new(samples, horizon, m, threads),
+            folded: Folded::default(),
             bounds,
             uniform: Uniform {
-                lo: sample_lo,
-                width,
-                hi: sample_hi,
+                lo: sample_lo.repeat(LANES),
+                width: width.repeat(LANES),
+                hi: sample_hi.repeat(LANES),
             },
             horizon,
             rng: Pcg64Mcg::seed_from_u64(seed),
@@ -111,13 +153,18 @@ impl Planner for RandomShooting {
         }
         let seed = self.rng.next_u64();
         let pop = &mut self.population;
+        let model = self.folded.load(model);
         pop.sample_and_evaluate(model, cost, x0, seed, &self.uniform);
         match argmin_finite(pop.costs()) {
-            Some(j) => Ok(Plan {
-                action: pop.action(j, 0).to_vec(),
-                predicted_cost: pop.costs()[j],
-                fallback: None,
-            }),
+            Some(j) => {
+                let mut action = vec![0.0; self.bounds.dim()];
+                pop.first_action(j, &mut action);
+                Ok(Plan {
+                    action,
+                    predicted_cost: pop.costs()[j],
+                    fallback: None,
+                })
+            }
             None => Ok(self.bounds.fallback(Fallback::NonFiniteCost)),
         }
     }

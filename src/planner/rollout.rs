@@ -1,0 +1,272 @@
+//! Rolling a batch of action sequences out through the model and summing the stage cost
+//! in the same pass: V = Σ_t c(x_{t+1}, u_t) for each of n rows.
+//!
+//! For the learned model ([`Dynamics::mlp_step`]) the input normalisation is folded into
+//! the first layer and the output de-normalisation into the last, once per plan:
+//! `W₀' = diag(1/σ_in) W₀`, `b₀' = b₀ − (μ_in/σ_in) W₀`, `W_L' = W_L diag(σ_out)`,
+//! `b_L' = b_L σ_out + μ_out` (equal to the model's step up to f32 rounding). A step is
+//! then one pass of the tiled kernel per layer that reads the state and the action where
+//! they are (no joined input row) and adds the state to the last layer's output in its
+//! epilogue, `x' = x + f(x, u)`; the stage cost follows on the rows still in L1. Any
+//! other model is stepped through [`Dynamics::step`].
+
+use super::Dynamics;
+use crate::cost::Cost;
+use crate::model::mlp::{dense_fused, FusedInput, Layer};
+use crate::model::{MlpStep, Workspace};
+
+/// A copy of the learned model's layers with its normalisations folded in, reused across
+/// plans (refolded by every [`Folded::load`]).
+#[derive(Debug, Default)]
+pub(crate) struct Folded {
+    layers: Vec<Layer>,
+    state_dim: usize,
+    /// Sums of the folded first-layer bias, in f64.
+    bias_acc: Vec<f64>,
+}
+
+/// The model a rollout steps: the folded MLP or any [`Dynamics`].
+#[derive(Clone, Copy)]
+pub(crate) enum StepModel<'a> {
+    /// The learned model, normalisations folded into the weights.
+    Folded(&'a Folded),
+    /// Any model, through [`Dynamics::step`].
+    Generic(&'a dyn Dynamics),
+}
+
+impl Folded {
+    /// Folds `model`'s normalisations into this copy of its weights when it is the
+    /// learned MLP step (and every folded value is finite); the model to roll out with.
+    /// Allocates only when the model's shapes change.
+    pub(crate) fn load<'a>(&'a mut self, model: &'a dyn Dynamics) -> StepModel<'a> {
+        match model.mlp_step() {
+            Some(step) if self.fold(&step, model.state_dim()) => StepModel::Folded(self),
+            _ => StepModel::Generic(model),
+        }
+    }
+
+    fn fold(&mut self, step: &MlpStep<'_>, state_dim: usize) -> bool {
+        let src = &step.mlp.layers;
+        let n_layers = src.len();
+        if n_layers == 0
+            || step.input_norm.dim() != src[0].inputs
+            || step.output_norm.dim() != src[n_layers - 1].outputs
+        {
+            return false;
+        }
+        self.state_dim = state_dim;
+        self.layers.truncate(n_layers);
+        for (l, layer) in src.iter().enumerate() {
+            if let Some(dst) = self.layers.get_mut(l) {
+                dst.inputs = layer.inputs;
+                dst.outputs = layer.outputs;
+                dst.weights.clone_from(&layer.weights);
+                dst.bias.clone_from(&layer.bias);
+            } else {
+                self.layers.push(layer.clone());
+            }
+        }
+        // First layer: z = ((v − μ) / σ) · W + b = v · (W / σ) + (b − (μ / σ) · W).
+        let (mean, std) = (&step.input_norm.mean, &step.input_norm.std);
+        let first = &mut self.layers[0];
+        let c = first.outputs;
+        self.bias_acc.clear();
+        self.bias_acc
+            .extend(first.bias.iter().map(|b| f64::from(*b)));
+        for (i, (mu, sd)) in mean.iter().zip(std).enumerate() {
+            let inv = 1.0 / sd;
+            let shift = f64::from(mu * inv);
+            for (w, acc) in first.weights[i * c..(i + 1) * c]
+                .iter_mut()
+                .zip(&mut self.bias_acc)
+            {
+                *acc -= shift * f64::from(*w);
+                *w *= inv;
+            }
+        }
+        for (b, acc) in first.bias.iter_mut().zip(&self.bias_acc) {
+            *b = *acc as f32;
+        }
+        // Last layer: out · σ + μ = h · (W σ) + (b σ + μ).
+        let (mean, std) = (&step.output_norm.mean, &step.output_norm.std);
+        let last = &mut self.layers[n_layers - 1];
+        let c = last.outputs;
+        for row in last.weights.chunks_exact_mut(c) {
+            for (w, sd) in row.iter_mut().zip(std) {
+                *w *= sd;
+            }
+        }
+        for ((b, sd), mu) in last.bias.iter_mut().zip(std).zip(mean) {
+            *b = *b * sd + mu;
+        }
+        self.layers
+            .iter()
+            .all(|l| l.weights.iter().chain(&l.bias).all(|v| v.is_finite()))
+    }
+}
+
+/// Buffers of one rollout (one per thread), reused across calls.
+#[derive(Debug, Default)]
+pub(crate) struct Scratch {
+    xs: Vec<f32>,
+    x_next: Vec<f32>,
+    /// Hidden activations, one buffer per hidden layer.
+    hidden: Vec<Vec<f32>>,
+    /// The joined input row of the `sgemm` path.
+    join: Vec<f32>,
+    stage: Vec<f32>,
+    ws: Workspace,
+}
+
+fn fit(v: &mut Vec<f32>, len: usize) {
+    if v.len() < len {
+        v.resize(len, 0.0);
+    }
+}
+
+impl StepModel<'_> {
+    /// Total cost V of each of n sequences into `costs` (n); `seqs` is laid out step
+    /// major, `seqs[(t · n + j) · m + d]`, so each step's actions are one contiguous batch.
+    /// Non-finite totals become +inf.
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn costs(
+        &self,
+        cost: &Cost,
+        x0: &[f32],
+        seqs: &[f32],
+        n: usize,
+        horizon: usize,
+        m: usize,
+        costs: &mut [f32],
+        sc: &mut Scratch,
+    ) {
+        let s = x0.len();
+        sc.xs.clear();
+        for _ in 0..n {
+            sc.xs.extend_from_slice(x0);
+        }
+        fit(&mut sc.x_next, n * s);
+        fit(&mut sc.stage, n);
+        costs[..n].fill(0.0);
+        for t in 0..horizon {
+            let us = &seqs[t * n * m..(t + 1) * n * m];
+            match self {
+                StepModel::Folded(f) => f.step(us, n, sc),
+                StepModel::Generic(model) => {
+                    model.step(&sc.xs, us, n, &mut sc.x_next[..n * s], &mut sc.ws)
+                }
+            }
+            cost.stage_batch(&sc.x_next[..n * s], us, n, &mut sc.stage);
+            for (c, st) in costs.iter_mut().zip(&sc.stage[..n]) {
+                *c += st;
+            }
+            std::mem::swap(&mut sc.xs, &mut sc.x_next);
+        }
+        for c in costs[..n].iter_mut() {
+            if !c.is_finite() {
+                *c = f32::INFINITY;
+            }
+        }
+    }
+}
+
+impl Folded {
+    /// `sc.x_next = x + f(x, u)` for n rows of `xs` (taken from `sc.xs`) and `us`.
+    fn step(&self, us: &[f32], n: usize, sc: &mut Scratch) {
+        let s = self.state_dim;
+        let n_layers = self.layers.len();
+        if sc.hidden.len() < n_layers - 1 {
+            sc.hidden.resize(n_layers - 1, Vec::new());
+        }
+        let xs = &sc.xs[..n * s];
+        for (l, layer) in self.layers.iter().enumerate() {
+            let last = l + 1 == n_layers;
+            let (before, after) = sc.hidden.split_at_mut(l);
+            let input = FusedInput {
+                a: if l == 0 {
+                    xs
+                } else {
+                    &before[l - 1][..n * layer.inputs]
+                },
+                k1: if l == 0 { s } else { layer.inputs },
+                a2: if l == 0 { us } else { &[] },
+                residual: if last { xs } else { &[] },
+                relu: !last,
+            };
+            let out = if last {
+                &mut sc.x_next[..n * s]
+            } else {
+                let h = &mut after[0];
+                fit(h, n * layer.outputs);
+                &mut h[..n * layer.outputs]
+            };
+            dense_fused(n, layer, &input, out, &mut sc.join);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::cost::CostConfig;
+    use crate::model::{DynamicsModel, Mlp, Normalizer, WeightInit};
+    use rand::{Rng, SeedableRng};
+    use rand_pcg::Pcg64Mcg;
+
+    /// A model with non-trivial normalisations on both sides.
+    fn model(sizes: &[usize], rng: &mut Pcg64Mcg) -> DynamicsModel {
+        let (s, m) = (sizes[sizes.len() - 1], sizes[0] - sizes[sizes.len() - 1]);
+        let mlp = Mlp::init(sizes, WeightInit::GlorotUniform, rng);
+        let norm = |dim: usize, rng: &mut Pcg64Mcg, sd: f32| Normalizer {
+            mean: (0..dim).map(|_| rng.gen_range(-0.5..0.5)).collect(),
+            std: (0..dim).map(|_| sd * rng.gen_range(0.5..2.0)).collect(),
+        };
+        let (input, output) = (norm(s + m, rng, 1.0), norm(s, rng, 0.05));
+        DynamicsModel::new(s, m, input, output, mlp).expect("model")
+    }
+
+    #[test]
+    fn the_folded_rollout_matches_the_model_step() {
+        let mut rng = Pcg64Mcg::seed_from_u64(8);
+        // Tiled widths (64, 32, 16) and widths that take the sgemm path (5 → 12 → 4).
+        for sizes in [
+            vec![39, 64, 32],
+            vec![9, 16, 32, 7],
+            vec![5, 12, 4],
+            vec![6, 4],
+        ] {
+            let dyn_model = model(&sizes, &mut rng);
+            let (s, m) = (dyn_model.state_dim(), dyn_model.action_dim());
+            let cfg: CostConfig = toml::from_str(&format!(
+                "[[terms]]\nkind = \"state_quadratic\"\nindices = [0, {}]\n\
+                 [[terms]]\nkind = \"action_quadratic\"\nweight = 0.1\n",
+                s - 1
+            ))
+            .expect("cost");
+            let cost = Cost::new(&cfg, s, m).expect("cost");
+            let (n, h) = (29, 4);
+            let x0: Vec<f32> = (0..s).map(|_| rng.gen_range(-1.0..1.0)).collect();
+            let seqs: Vec<f32> = (0..h * n * m).map(|_| rng.gen_range(-1.0..1.0)).collect();
+            let mut folded = Folded::default();
+            let fast = folded.load(&dyn_model);
+            assert!(matches!(fast, StepModel::Folded(_)));
+            let (mut got, mut want) = (vec![0.0; n], vec![0.0; n]);
+            let mut sc = Scratch::default();
+            fast.costs(&cost, &x0, &seqs, n, h, m, &mut got, &mut sc);
+            StepModel::Generic(&dyn_model).costs(&cost, &x0, &seqs, n, h, m, &mut want, &mut sc);
+            for (g, w) in got.iter().zip(&want) {
+                assert!(
+                    (g - w).abs() <= 1e-4 * w.abs().max(1.0),
+                    "{sizes:?}: {g} vs {w}"
+                );
+            }
+            // Each row's cost is the same whatever rows share the call.
+            let mut one = vec![0.0; 1];
+            let first: Vec<f32> = (0..h)
+                .flat_map(|t| seqs[t * n * m..t * n * m + m].to_vec())
+                .collect();
+            fast.costs(&cost, &x0, &first, 1, h, m, &mut one, &mut sc);
+            assert_eq!(one[0].to_bits(), got[0].to_bits(), "{sizes:?}");
+        }
+    }
+}
