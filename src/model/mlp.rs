@@ -156,6 +156,53 @@ pub fn matmul(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], c: &mut [f32])
     gemm(m, k, n, a, (k, 1), b, (n, 1), 0.0, c, n);
 }
 
+/// `out[j] = Σ_i a[i] · w[i · stride + j]` for one row `a` (a vector times a matrix whose
+/// rows are contiguous, `stride` apart, with `stride ≥ out.len()` rounded up to a multiple
+/// of [`ROW_LANES`] and the padding readable). Sixteen columns at a time with four partial
+/// sums over i, so that the chain of dependent additions is a quarter of the length
+/// (meant for a single row, where that chain, not the arithmetic, sets the time; the sums'
+/// order therefore differs from the batched kernels'). Inline it into
+/// [`with_wide_vectors`] to get the wide instructions.
+///
+/// # Panics
+/// If `w` is shorter than `a.len()` rows of `stride`, or `stride` is not a multiple of
+/// [`ROW_LANES`] at least `out.len()`.
+#[inline(always)]
+pub fn row_times_rows(a: &[f32], w: &[f32], stride: usize, out: &mut [f32]) {
+    const L: usize = ROW_LANES;
+    assert!(stride % L == 0 && stride >= out.len() && w.len() >= a.len() * stride);
+    let k = a.len();
+    for (c, out) in out.chunks_mut(L).enumerate() {
+        let mut acc = [[0f32; L]; 4];
+        let mut i = 0;
+        while i + 4 <= k {
+            for (p, acc_p) in acc.iter_mut().enumerate() {
+                let row = &w[(i + p) * stride + c * L..(i + p) * stride + (c + 1) * L];
+                let av = a[i + p];
+                for (x, r) in acc_p.iter_mut().zip(row) {
+                    *x = av.mul_add(*r, *x);
+                }
+            }
+            i += 4;
+        }
+        while i < k {
+            let row = &w[i * stride + c * L..i * stride + (c + 1) * L];
+            for (x, r) in acc[0].iter_mut().zip(row) {
+                *x = a[i].mul_add(*r, *x);
+            }
+            i += 1;
+        }
+        let mut sum = [0f32; L];
+        for (l, s) in sum.iter_mut().enumerate() {
+            *s = (acc[0][l] + acc[1][l]) + (acc[2][l] + acc[3][l]);
+        }
+        out.copy_from_slice(&sum[..out.len()]);
+    }
+}
+
+/// The column block of [`row_times_rows`].
+pub const ROW_LANES: usize = 16;
+
 /// Runs `f` compiled for the widest vector instructions this CPU has (AVX-512 or AVX2
 /// with FMA, detected at run time; plain otherwise), so that the elementwise loops `f`
 /// inlines (normalisation, cost terms, sampling) are vectorised as wide as the matrix

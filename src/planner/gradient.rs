@@ -7,6 +7,7 @@
 //! unconstrained and relies on the input penalty; projection keeps the same update inside
 //! the bounds).
 
+use super::rollout::{Folded, StepModel, VjpScratch};
 use super::{check_dims, Bounds, Dynamics, Fallback, Plan, PlanError, Planner};
 use crate::cost::Cost;
 use crate::model::Workspace;
@@ -24,8 +25,14 @@ pub struct GradientDescent {
     grad: Vec<f32>,
     /// States x_0..x_H, (H + 1) × s.
     xs: Vec<f32>,
-    /// One recorded model pass per step.
+    /// The learned model with its normalisations folded in (refolded every plan).
+    folded: Folded,
+    /// One recorded model pass per step: the hidden activations of the folded model, or
+    /// the workspace of any other.
+    hidden: Vec<Vec<Vec<f32>>>,
     ws: Vec<Workspace>,
+    join: Vec<f32>,
+    vjp: VjpScratch,
     lambda: Vec<f32>,
     gx: Vec<f32>,
     gu: Vec<f32>,
@@ -63,7 +70,11 @@ impl GradientDescent {
             warm: false,
             grad: vec![0.0; horizon * m],
             xs: Vec::new(),
+            folded: Folded::default(),
+            hidden: vec![Vec::new(); horizon],
             ws: (0..horizon).map(|_| Workspace::new()).collect(),
+            join: Vec::new(),
+            vjp: VjpScratch::default(),
             lambda: Vec::new(),
             gx: Vec::new(),
             gu: vec![0.0; m],
@@ -104,10 +115,13 @@ impl GradientDescent {
                 });
             }
         }
-        Ok(self.backprop(model, cost, x0, us, grad))
+        let mut folded = std::mem::take(&mut self.folded);
+        let v = self.backprop(folded.load_with(model, true), cost, x0, us, grad);
+        self.folded = folded;
+        Ok(v)
     }
 
-    fn forward(&mut self, model: &dyn Dynamics, cost: &Cost, x0: &[f32], us: &[f32]) -> f32 {
+    fn forward(&mut self, model: StepModel<'_>, cost: &Cost, x0: &[f32], us: &[f32]) -> f32 {
         let (s, m) = (x0.len(), self.bounds.dim());
         self.xs.resize((self.horizon + 1) * s, 0.0);
         self.xs[..s].copy_from_slice(x0);
@@ -115,7 +129,13 @@ impl GradientDescent {
         for t in 0..self.horizon {
             let (done, rest) = self.xs.split_at_mut((t + 1) * s);
             let u = &us[t * m..(t + 1) * m];
-            model.step(&done[t * s..], u, 1, &mut rest[..s], &mut self.ws[t]);
+            let (x, x_next) = (&done[t * s..], &mut rest[..s]);
+            match model {
+                StepModel::Folded(f) => {
+                    f.step_rows(x, u, 1, x_next, &mut self.hidden[t], &mut self.join)
+                }
+                StepModel::Generic(model) => model.step(x, u, 1, x_next, &mut self.ws[t]),
+            }
             cost.stage_batch(&rest[..s], u, 1, &mut self.stage);
             v += self.stage[0];
         }
@@ -124,7 +144,7 @@ impl GradientDescent {
 
     fn backprop(
         &mut self,
-        model: &dyn Dynamics,
+        model: StepModel<'_>,
         cost: &Cost,
         x0: &[f32],
         us: &[f32],
@@ -145,15 +165,24 @@ impl GradientDescent {
                 *l += c;
             }
             let x = &self.xs[t * s..(t + 1) * s];
-            model.vjp(
-                x,
-                u,
-                1,
-                &self.lambda,
-                &mut self.gx,
-                &mut self.gu,
-                &mut self.ws[t],
-            );
+            match model {
+                StepModel::Folded(f) => f.vjp(
+                    &self.hidden[t],
+                    &self.lambda,
+                    &mut self.gx,
+                    &mut self.gu,
+                    &mut self.vjp,
+                ),
+                StepModel::Generic(model) => model.vjp(
+                    x,
+                    u,
+                    1,
+                    &self.lambda,
+                    &mut self.gx,
+                    &mut self.gu,
+                    &mut self.ws[t],
+                ),
+            }
             for d in 0..m {
                 grad[t * m + d] = self.gu[d] + self.cgu[d];
             }
@@ -184,6 +213,8 @@ impl Planner for GradientDescent {
         }
         let mut us = std::mem::take(&mut self.us);
         let mut grad = std::mem::take(&mut self.grad);
+        let mut folded = std::mem::take(&mut self.folded);
+        let model = folded.load_with(model, true);
         for _ in 0..self.steps {
             self.backprop(model, cost, x0, &us, &mut grad);
             if !grad.iter().all(|g| g.is_finite()) {
@@ -197,6 +228,7 @@ impl Planner for GradientDescent {
         let v = self.forward(model, cost, x0, &us);
         self.us = us;
         self.grad = grad;
+        self.folded = folded;
         if v.is_finite() {
             self.warm = true;
             Ok(Plan {

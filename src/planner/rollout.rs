@@ -12,7 +12,9 @@
 
 use super::Dynamics;
 use crate::cost::Cost;
-use crate::model::mlp::{dense_fused, FusedInput, Layer};
+use crate::model::mlp::{
+    dense_fused, row_times_rows, with_wide_vectors, FusedInput, Layer, ROW_LANES,
+};
 use crate::model::{MlpStep, Workspace};
 
 /// A copy of the learned model's layers with its normalisations folded in, reused across
@@ -23,6 +25,8 @@ pub(crate) struct Folded {
     state_dim: usize,
     /// Sums of the folded first-layer bias, in f64.
     bias_acc: Vec<f64>,
+    /// Each layer's weights transposed, for [`Folded::vjp`] (see [`Folded::load_with`]).
+    transposed: Vec<Vec<f32>>,
 }
 
 /// The model a rollout steps: the folded MLP or any [`Dynamics`].
@@ -39,8 +43,23 @@ impl Folded {
     /// learned MLP step (and every folded value is finite); the model to roll out with.
     /// Allocates only when the model's shapes change.
     pub(crate) fn load<'a>(&'a mut self, model: &'a dyn Dynamics) -> StepModel<'a> {
+        self.load_with(model, false)
+    }
+
+    /// [`Folded::load`], and with `transposed` each folded layer's weights also kept
+    /// transposed (`outputs × inputs`), which [`Folded::vjp`] needs.
+    pub(crate) fn load_with<'a>(
+        &'a mut self,
+        model: &'a dyn Dynamics,
+        transposed: bool,
+    ) -> StepModel<'a> {
         match model.mlp_step() {
-            Some(step) if self.fold(&step, model.state_dim()) => StepModel::Folded(self),
+            Some(step) if self.fold(&step, model.state_dim()) => {
+                if transposed {
+                    self.transpose();
+                }
+                StepModel::Folded(self)
+            }
             _ => StepModel::Generic(model),
         }
     }
@@ -171,17 +190,38 @@ impl StepModel<'_> {
 }
 
 impl Folded {
-    /// `sc.x_next = x + f(x, u)` for n rows of `xs` (taken from `sc.xs`) and `us`.
+    /// `sc.x_next = x + f(x, u)` for n rows of `sc.xs` and `us`.
     fn step(&self, us: &[f32], n: usize, sc: &mut Scratch) {
         let s = self.state_dim;
+        let Scratch {
+            xs,
+            x_next,
+            hidden,
+            join,
+            ..
+        } = sc;
+        self.step_rows(&xs[..n * s], us, n, &mut x_next[..n * s], hidden, join);
+    }
+
+    /// `x_next = x + f(x, u)` for n rows, the hidden activations left in `hidden` (one
+    /// buffer per hidden layer, n × width) for [`Folded::vjp`].
+    pub(crate) fn step_rows(
+        &self,
+        xs: &[f32],
+        us: &[f32],
+        n: usize,
+        x_next: &mut [f32],
+        hidden: &mut Vec<Vec<f32>>,
+        join: &mut Vec<f32>,
+    ) {
+        let s = self.state_dim;
         let n_layers = self.layers.len();
-        if sc.hidden.len() < n_layers - 1 {
-            sc.hidden.resize(n_layers - 1, Vec::new());
+        if hidden.len() < n_layers - 1 {
+            hidden.resize(n_layers - 1, Vec::new());
         }
-        let xs = &sc.xs[..n * s];
         for (l, layer) in self.layers.iter().enumerate() {
             let last = l + 1 == n_layers;
-            let (before, after) = sc.hidden.split_at_mut(l);
+            let (before, after) = hidden.split_at_mut(l);
             let input = FusedInput {
                 a: if l == 0 {
                     xs
@@ -194,15 +234,86 @@ impl Folded {
                 relu: !last,
             };
             let out = if last {
-                &mut sc.x_next[..n * s]
+                &mut *x_next
             } else {
                 let h = &mut after[0];
                 fit(h, n * layer.outputs);
                 &mut h[..n * layer.outputs]
             };
-            dense_fused(n, layer, &input, out, &mut sc.join);
+            dense_fused(n, layer, &input, out, join);
         }
     }
+
+    /// The vector-Jacobian product of the step last computed by [`Folded::step_rows`]
+    /// into `hidden` (one row): given `g_next` = dL/dx', writes dL/dx into `gx` and dL/du
+    /// into `gu`. Backwards through the layers as `δ_{l−1} = (δ_l · W_lᵀ) ⊙ [h_{l−1} > 0]`
+    /// with the transposed weights of [`Folded::load_with`] (rows contiguous, so each
+    /// product is a sum of scaled rows), and `dL/dx = g_next + δ_in[..s]` for the
+    /// residual.
+    pub(crate) fn vjp(
+        &self,
+        hidden: &[Vec<f32>],
+        g_next: &[f32],
+        gx: &mut [f32],
+        gu: &mut [f32],
+        sc: &mut VjpScratch,
+    ) {
+        let s = self.state_dim;
+        sc.delta.clear();
+        sc.delta.extend_from_slice(g_next);
+        for l in (0..self.layers.len()).rev() {
+            let layer = &self.layers[l];
+            fit(&mut sc.prev, layer.inputs);
+            let prev = &mut sc.prev[..layer.inputs];
+            let stride = padded(layer.inputs);
+            with_wide_vectors(
+                #[inline(always)]
+                || row_times_rows(&sc.delta, &self.transposed[l], stride, prev),
+            );
+            if l > 0 {
+                for (d, h) in prev.iter_mut().zip(&hidden[l - 1]) {
+                    if *h <= 0.0 {
+                        *d = 0.0;
+                    }
+                }
+            }
+            std::mem::swap(&mut sc.delta, &mut sc.prev);
+            sc.delta.truncate(layer.inputs);
+        }
+        for ((g, n), d) in gx.iter_mut().zip(g_next).zip(&sc.delta[..s]) {
+            *g = n + d;
+        }
+        gu.copy_from_slice(&sc.delta[s..s + gu.len()]);
+    }
+
+    /// Keeps each layer's weights transposed, `outputs × inputs` with rows padded (with
+    /// zeros) to [`padded`] columns.
+    fn transpose(&mut self) {
+        self.transposed.resize(self.layers.len(), Vec::new());
+        for (t, layer) in self.transposed.iter_mut().zip(&self.layers) {
+            let (k, c) = (layer.inputs, layer.outputs);
+            let kp = padded(k);
+            t.clear();
+            t.resize(c * kp, 0.0);
+            for o in 0..c {
+                for i in 0..k {
+                    t[o * kp + i] = layer.weights[i * c + o];
+                }
+            }
+        }
+    }
+}
+
+/// `k` rounded up to the column block of [`row_times_rows`].
+fn padded(k: usize) -> usize {
+    k.div_ceil(ROW_LANES) * ROW_LANES
+}
+
+/// Buffers of [`Folded::vjp`].
+#[derive(Debug, Default)]
+pub(crate) struct VjpScratch {
+    delta: Vec<f32>,
+    prev: Vec<f32>,
 }
 
 #[cfg(test)]
@@ -267,6 +378,44 @@ mod tests {
                 .collect();
             fast.costs(&cost, &x0, &first, 1, h, m, &mut one, &mut sc);
             assert_eq!(one[0].to_bits(), got[0].to_bits(), "{sizes:?}");
+        }
+    }
+
+    #[test]
+    fn the_folded_vjp_matches_the_model_vjp() {
+        let mut rng = Pcg64Mcg::seed_from_u64(9);
+        for sizes in [
+            vec![39, 64, 32],
+            vec![9, 16, 32, 7],
+            vec![5, 12, 4],
+            vec![6, 4],
+        ] {
+            let dyn_model = model(&sizes, &mut rng);
+            let (s, m) = (dyn_model.state_dim(), dyn_model.action_dim());
+            let x: Vec<f32> = (0..s).map(|_| rng.gen_range(-1.0..1.0)).collect();
+            let u: Vec<f32> = (0..m).map(|_| rng.gen_range(-1.0..1.0)).collect();
+            let g: Vec<f32> = (0..s).map(|_| rng.gen_range(-1.0..1.0)).collect();
+            let mut ws = Workspace::new();
+            let (mut want_next, mut want_gx, mut want_gu) =
+                (vec![0.0; s], vec![0.0; s], vec![0.0; m]);
+            dyn_model.step(&x, &u, 1, &mut want_next, &mut ws);
+            dyn_model.vjp(&x, &u, 1, &g, &mut want_gx, &mut want_gu, &mut ws);
+            let mut folded = Folded::default();
+            let StepModel::Folded(f) = folded.load_with(&dyn_model, true) else {
+                panic!("not folded");
+            };
+            let (mut hidden, mut join, mut sc) = (Vec::new(), Vec::new(), VjpScratch::default());
+            let (mut next, mut gx, mut gu) = (vec![0.0; s], vec![0.0; s], vec![0.0; m]);
+            f.step_rows(&x, &u, 1, &mut next, &mut hidden, &mut join);
+            f.vjp(&hidden, &g, &mut gx, &mut gu, &mut sc);
+            for (got, want) in [(&next, &want_next), (&gx, &want_gx), (&gu, &want_gu)] {
+                for (a, b) in got.iter().zip(want.iter()) {
+                    assert!(
+                        (a - b).abs() <= 1e-4 * b.abs().max(1.0),
+                        "{sizes:?}: {a} vs {b}"
+                    );
+                }
+            }
         }
     }
 }
