@@ -170,7 +170,7 @@ pub fn matmul(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], c: &mut [f32])
 #[inline(always)]
 pub fn row_times_rows(a: &[f32], w: &[f32], stride: usize, out: &mut [f32]) {
     const L: usize = ROW_LANES;
-    assert!(stride % L == 0 && stride >= out.len() && w.len() >= a.len() * stride);
+    assert!(stride.is_multiple_of(L) && stride >= out.len() && w.len() >= a.len() * stride);
     let k = a.len();
     for (c, out) in out.chunks_mut(L).enumerate() {
         let mut acc = [[0f32; L]; 4];
