@@ -362,14 +362,18 @@ fn product_rate(layers: &[usize], rows: usize, threads: usize) -> (f64, f64) {
     };
     let mut probe = vec![0.0; per_thread * layers[1]];
     let tiled_exists = dense_product(per_thread, &dense[0], &input, &mut probe);
-    let mut rate = [0.0f64; 2];
-    for tiled in [false, true] {
-        if tiled && !tiled_exists {
-            continue;
-        }
+    let kernels: &[bool] = if tiled_exists {
+        &[false, true]
+    } else {
+        &[false]
+    };
+    for &tiled in kernels {
         run(reps, tiled); // warm-up
-        let mut rates = Vec::new();
-        for _ in 0..15 {
+    }
+    // Rounds of the two kernels alternate, so that both see the same machine.
+    let mut rates = [Vec::new(), Vec::new()];
+    for _ in 0..ROUNDS {
+        for &tiled in kernels {
             let t = Instant::now();
             if threads == 1 {
                 std::hint::black_box(run(reps, tiled));
@@ -382,13 +386,20 @@ fn product_rate(layers: &[usize], rows: usize, threads: usize) -> (f64, f64) {
                     }
                 });
             }
-            rates.push(flops * reps as f64 / t.elapsed().as_secs_f64() / 1e9);
+            rates[usize::from(tiled)].push(flops * reps as f64 / t.elapsed().as_secs_f64() / 1e9);
         }
-        rates.sort_by(f64::total_cmp);
-        rate[usize::from(tiled)] = quantile(&rates, 0.5);
+    }
+    let mut rate = [0.0f64; 2];
+    for (r, mut v) in rate.iter_mut().zip(rates) {
+        v.sort_by(f64::total_cmp);
+        *r = quantile(&v, 0.5);
     }
     (rate[0], rate[1])
 }
+
+/// Timed rounds of each roofline product (each about 2 ms of work); the rate is their
+/// median.
+const ROUNDS: usize = 21;
 
 /// Times one planner: `warmup` plans, then `plans` timed ones from the same state.
 fn time_planner(
@@ -426,6 +437,8 @@ pub fn run(opts: &BenchOptions) -> Result<BenchReport, BenchError> {
             if let PlannerConfig::RandomShooting { samples, .. } = cfg {
                 row_counts.push(*samples);
                 row_counts.push(samples.div_ceil(8).max(1));
+                // The planners' own block: each thread multiplies blocks of this many rows.
+                row_counts.push(planner::BLOCK_ROWS.min(*samples) * threads);
             }
         }
         // The fastest row count, for each kernel.

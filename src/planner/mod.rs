@@ -27,6 +27,7 @@ use crate::cost::Cost;
 pub use crate::model::Dynamics;
 
 pub use cem::Cem;
+pub use population::BLOCK_ROWS;
 pub use gradient::GradientDescent;
 pub use random_shooting::RandomShooting;
 

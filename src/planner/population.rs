@@ -24,7 +24,7 @@ use crate::model::mlp::with_wide_vectors;
 /// Rows per block: 48 rows' states, hidden activations and next states (≈ 24 KB for the
 /// insertion model) stay in L1 with the weights, and 48 is a multiple of the tiled
 /// kernel's 6 and 12 row tiles.
-pub(crate) const BLOCK_ROWS: usize = 48;
+pub const BLOCK_ROWS: usize = 48;
 
 /// Lanes of the sampling generator: one 512-bit vector of 32-bit words.
 pub(crate) const LANES: usize = 16;
