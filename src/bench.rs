@@ -441,7 +441,8 @@ pub fn run(opts: &BenchOptions) -> Result<BenchReport, BenchError> {
                 row_counts.push(planner::BLOCK_ROWS.min(*samples) * threads);
             }
         }
-        // The fastest row count, for each kernel.
+        // The fastest row count for each kernel, measured before the task's planners
+        // and again after them (the better of the two: the machine's speed drifts).
         let mut best = Roofline {
             task: task.name,
             layers: task.layers.clone(),
@@ -450,17 +451,19 @@ pub fn run(opts: &BenchOptions) -> Result<BenchReport, BenchError> {
             sgemm_gflops: 0.0,
             tiled_gflops: 0.0,
         };
-        for rows in row_counts {
-            let (sgemm, tiled) = product_rate(&task.layers, rows, threads);
-            best.sgemm_gflops = best.sgemm_gflops.max(sgemm);
-            best.tiled_gflops = best.tiled_gflops.max(tiled);
-            if sgemm.max(tiled) > best.gflops {
-                best.gflops = sgemm.max(tiled);
-                best.rows = rows;
+        let measure_roofline = |best: &mut Roofline| {
+            for &rows in &row_counts {
+                let (sgemm, tiled) = product_rate(&task.layers, rows, threads);
+                best.sgemm_gflops = best.sgemm_gflops.max(sgemm);
+                best.tiled_gflops = best.tiled_gflops.max(tiled);
+                if sgemm.max(tiled) > best.gflops {
+                    best.gflops = sgemm.max(tiled);
+                    best.rows = rows;
+                }
             }
-        }
-        let (roof, sgemm_roof) = (best.gflops, best.sgemm_gflops);
-        roofline.push(best);
+        };
+        measure_roofline(&mut best);
+        let mut timed = Vec::new();
         for (cfg, thesis_ms) in &task.planners {
             let name = format!("{}/{}", task.name, cfg.kind_name());
             if opts
@@ -473,6 +476,12 @@ pub fn run(opts: &BenchOptions) -> Result<BenchReport, BenchError> {
             let mut cfg = cfg.clone();
             cfg.set_threads(threads);
             let times = time_planner(&task, &cfg, opts)?;
+            timed.push((cfg, *thesis_ms, times));
+        }
+        measure_roofline(&mut best);
+        let (roof, sgemm_roof) = (best.gflops, best.sgemm_gflops);
+        roofline.push(best);
+        for (cfg, thesis_ms, times) in timed {
             let median = quantile(&times, 0.5);
             let mean = times.iter().sum::<f64>() / times.len() as f64;
             let flops = flops_per_plan(&cfg, &task.layers);
@@ -493,7 +502,7 @@ pub fn run(opts: &BenchOptions) -> Result<BenchReport, BenchError> {
                 } else {
                     0.0
                 },
-                thesis_ms: *thesis_ms,
+                thesis_ms,
             });
         }
     }

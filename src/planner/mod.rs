@@ -27,8 +27,8 @@ use crate::cost::Cost;
 pub use crate::model::Dynamics;
 
 pub use cem::Cem;
-pub use population::BLOCK_ROWS;
 pub use gradient::GradientDescent;
+pub use population::BLOCK_ROWS;
 pub use random_shooting::RandomShooting;
 
 /// The result of one planning step.
