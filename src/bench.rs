@@ -49,8 +49,8 @@ pub struct BenchOptions {
     pub plans: usize,
     /// Untimed plans before the timed ones. Default 20.
     pub warmup: usize,
-    /// Only the planners whose "task/planner" name contains this (for profiling).
-    /// Default: all.
+    /// Only the planners whose "task/planner" name contains this (for profiling; `mbmpc
+    /// bench` reads it from the environment variable `MBMPC_BENCH_ONLY`). Default: all.
     pub only: Option<String>,
 }
 
@@ -362,14 +362,18 @@ fn product_rate(layers: &[usize], rows: usize, threads: usize) -> (f64, f64) {
     };
     let mut probe = vec![0.0; per_thread * layers[1]];
     let tiled_exists = dense_product(per_thread, &dense[0], &input, &mut probe);
-    let mut rate = [0.0f64; 2];
-    for tiled in [false, true] {
-        if tiled && !tiled_exists {
-            continue;
-        }
+    let kernels: &[bool] = if tiled_exists {
+        &[false, true]
+    } else {
+        &[false]
+    };
+    for &tiled in kernels {
         run(reps, tiled); // warm-up
-        let mut rates = Vec::new();
-        for _ in 0..15 {
+    }
+    // Rounds of the two kernels alternate, so that both see the same machine.
+    let mut rates = [Vec::new(), Vec::new()];
+    for _ in 0..ROUNDS {
+        for &tiled in kernels {
             let t = Instant::now();
             if threads == 1 {
                 std::hint::black_box(run(reps, tiled));
@@ -382,13 +386,20 @@ fn product_rate(layers: &[usize], rows: usize, threads: usize) -> (f64, f64) {
                     }
                 });
             }
-            rates.push(flops * reps as f64 / t.elapsed().as_secs_f64() / 1e9);
+            rates[usize::from(tiled)].push(flops * reps as f64 / t.elapsed().as_secs_f64() / 1e9);
         }
-        rates.sort_by(f64::total_cmp);
-        rate[usize::from(tiled)] = quantile(&rates, 0.5);
+    }
+    let mut rate = [0.0f64; 2];
+    for (r, mut v) in rate.iter_mut().zip(rates) {
+        v.sort_by(f64::total_cmp);
+        *r = quantile(&v, 0.5);
     }
     (rate[0], rate[1])
 }
+
+/// Timed rounds of each roofline product (each about 2 ms of work); the rate is their
+/// median.
+const ROUNDS: usize = 21;
 
 /// Times one planner: `warmup` plans, then `plans` timed ones from the same state.
 fn time_planner(
@@ -426,9 +437,12 @@ pub fn run(opts: &BenchOptions) -> Result<BenchReport, BenchError> {
             if let PlannerConfig::RandomShooting { samples, .. } = cfg {
                 row_counts.push(*samples);
                 row_counts.push(samples.div_ceil(8).max(1));
+                // The planners' own block: each thread multiplies blocks of this many rows.
+                row_counts.push(planner::BLOCK_ROWS.min(*samples) * threads);
             }
         }
-        // The fastest row count, for each kernel.
+        // The fastest row count for each kernel, measured before the task's planners
+        // and again after them (the better of the two: the machine's speed drifts).
         let mut best = Roofline {
             task: task.name,
             layers: task.layers.clone(),
@@ -437,17 +451,19 @@ pub fn run(opts: &BenchOptions) -> Result<BenchReport, BenchError> {
             sgemm_gflops: 0.0,
             tiled_gflops: 0.0,
         };
-        for rows in row_counts {
-            let (sgemm, tiled) = product_rate(&task.layers, rows, threads);
-            best.sgemm_gflops = best.sgemm_gflops.max(sgemm);
-            best.tiled_gflops = best.tiled_gflops.max(tiled);
-            if sgemm.max(tiled) > best.gflops {
-                best.gflops = sgemm.max(tiled);
-                best.rows = rows;
+        let measure_roofline = |best: &mut Roofline| {
+            for &rows in &row_counts {
+                let (sgemm, tiled) = product_rate(&task.layers, rows, threads);
+                best.sgemm_gflops = best.sgemm_gflops.max(sgemm);
+                best.tiled_gflops = best.tiled_gflops.max(tiled);
+                if sgemm.max(tiled) > best.gflops {
+                    best.gflops = sgemm.max(tiled);
+                    best.rows = rows;
+                }
             }
-        }
-        let (roof, sgemm_roof) = (best.gflops, best.sgemm_gflops);
-        roofline.push(best);
+        };
+        measure_roofline(&mut best);
+        let mut timed = Vec::new();
         for (cfg, thesis_ms) in &task.planners {
             let name = format!("{}/{}", task.name, cfg.kind_name());
             if opts
@@ -460,6 +476,12 @@ pub fn run(opts: &BenchOptions) -> Result<BenchReport, BenchError> {
             let mut cfg = cfg.clone();
             cfg.set_threads(threads);
             let times = time_planner(&task, &cfg, opts)?;
+            timed.push((cfg, *thesis_ms, times));
+        }
+        measure_roofline(&mut best);
+        let (roof, sgemm_roof) = (best.gflops, best.sgemm_gflops);
+        roofline.push(best);
+        for (cfg, thesis_ms, times) in timed {
             let median = quantile(&times, 0.5);
             let mean = times.iter().sum::<f64>() / times.len() as f64;
             let flops = flops_per_plan(&cfg, &task.layers);
@@ -480,7 +502,7 @@ pub fn run(opts: &BenchOptions) -> Result<BenchReport, BenchError> {
                 } else {
                     0.0
                 },
-                thesis_ms: *thesis_ms,
+                thesis_ms,
             });
         }
     }
@@ -547,7 +569,11 @@ pub fn format_table(r: &BenchReport) -> String {
 
 /// `mbmpc bench`: runs and prints the table, or one JSON object with `json`.
 pub fn main(opts: &BenchOptions, json: bool) -> anyhow::Result<()> {
-    let report = run(opts)?;
+    let mut opts = opts.clone();
+    if opts.only.is_none() {
+        opts.only = std::env::var("MBMPC_BENCH_ONLY").ok();
+    }
+    let report = run(&opts)?;
     if json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
