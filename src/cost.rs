@@ -155,6 +155,86 @@ struct Dense {
     wu: Vec<f32>,
     /// Per log term: multiplicity per state dimension, target per dimension, weight, α.
     logs: Vec<(Vec<f32>, Vec<f32>, f32, f32)>,
+    /// The same terms as a list of the state columns read, for [`Dense::stage_rows`]'
+    /// rows-in-lanes blocks; None when there are more than [`MAX_LOGS`] log terms.
+    cols: Option<Columns>,
+}
+
+/// Log terms the rows-in-lanes blocks take (more fall back to row-by-row).
+const MAX_LOGS: usize = 4;
+
+/// Rows per rows-in-lanes block of [`Dense::stage_rows`].
+const BLOCK: usize = 16;
+
+/// The columns a dense cost reads: one entry per (state column, target) pair, whose
+/// squared distance `d²` adds `wq · d²` to the quadratic sum and `mult[k] · d²` to log
+/// term k's distance (so that a column shared by a quadratic and a log term with the same
+/// target is read and squared once), and the action columns with their weights.
+#[derive(Clone, Debug)]
+struct Columns {
+    /// State column of each entry.
+    col: Vec<usize>,
+    /// Target of each entry.
+    target: Vec<f32>,
+    /// Quadratic weight of each entry (0 when only log terms read it).
+    wq: Vec<f32>,
+    /// Multiplicity per entry and log term, entry-major (`entries × logs.len()`).
+    mult: Vec<f32>,
+    /// Action columns with a non-zero weight, and the weights.
+    ucol: Vec<usize>,
+    wu: Vec<f32>,
+}
+
+impl Columns {
+    fn build(d: &Dense) -> Option<Columns> {
+        let nl = d.logs.len();
+        if nl > MAX_LOGS {
+            return None;
+        }
+        let mut c = Columns {
+            col: Vec::new(),
+            target: Vec::new(),
+            wq: Vec::new(),
+            mult: Vec::new(),
+            ucol: Vec::new(),
+            wu: Vec::new(),
+        };
+        let entry = |c: &mut Columns, j: usize, t: f32| -> usize {
+            let found = c
+                .col
+                .iter()
+                .zip(&c.target)
+                .position(|(&cj, ct)| cj == j && ct.to_bits() == t.to_bits());
+            found.unwrap_or_else(|| {
+                c.col.push(j);
+                c.target.push(t);
+                c.wq.push(0.0);
+                c.mult.extend(std::iter::repeat(0.0).take(nl));
+                c.col.len() - 1
+            })
+        };
+        for (j, (&w, &t)) in d.wx.iter().zip(&d.tx).enumerate() {
+            if w != 0.0 {
+                let e = entry(&mut c, j, t);
+                c.wq[e] += w;
+            }
+        }
+        for (k, (mult, t, _, _)) in d.logs.iter().enumerate() {
+            for (j, (&mu, &t)) in mult.iter().zip(t).enumerate() {
+                if mu != 0.0 {
+                    let e = entry(&mut c, j, t);
+                    c.mult[e * nl + k] += mu;
+                }
+            }
+        }
+        for (j, &w) in d.wu.iter().enumerate() {
+            if w != 0.0 {
+                c.ucol.push(j);
+                c.wu.push(w);
+            }
+        }
+        Some(c)
+    }
 }
 
 /// ln(x) by Cephes' `logf` (range reduction to [√½, √2) and a degree-9 polynomial,
@@ -294,7 +374,15 @@ impl Dense {
                 }
             }
         }
-        Some(Dense { wx, tx, wu, logs })
+        let mut d = Dense {
+            wx,
+            tx,
+            wu,
+            logs,
+            cols: None,
+        };
+        d.cols = Columns::build(&d);
+        Some(d)
     }
 
     #[inline]
@@ -309,10 +397,11 @@ impl Dense {
         c
     }
 
-    /// `out[i] = c(x_i, u_i)` for the rows, the log terms' logarithms taken over blocks
-    /// of rows at once so that they vectorise.
+    /// `out[i] = c(x_i, u_i)` for the rows one row at a time (each row's weighted squares
+    /// summed across vector lanes), the log terms' logarithms taken over blocks of rows at
+    /// once so that they vectorise. The rows after the last full rows-in-lanes block.
     #[inline(always)]
-    fn stage_rows(&self, xs: &[f32], us: &[f32], s: usize, m: usize, out: &mut [f32]) {
+    fn stage_rows_by_row(&self, xs: &[f32], us: &[f32], s: usize, m: usize, out: &mut [f32]) {
         const CHUNK: usize = 64;
         let mut d2 = [0f32; CHUNK];
         for (c, out) in out.chunks_mut(CHUNK).enumerate() {
@@ -349,6 +438,232 @@ impl Dense {
                 }
             }
         }
+    }
+
+    /// `out[i] = c(x_i, u_i)` for the rows (xs n × s, us n × m): blocks of [`BLOCK`] rows
+    /// with the rows in vector lanes (each column the cost reads gathered from the block's
+    /// rows, its squared distance shared by the quadratic and the log terms, the
+    /// logarithms of the block at once), with AVX-512 or AVX2 gathers when the CPU has
+    /// them; the rows after the last full block one by one.
+    fn stage_rows(&self, xs: &[f32], us: &[f32], s: usize, m: usize, out: &mut [f32]) {
+        let n = out.len();
+        let full = match &self.cols {
+            Some(_) if s > 0 && s <= GATHER_MAX && m <= GATHER_MAX => n - n % BLOCK,
+            _ => 0,
+        };
+        if let Some(c) = self.cols.as_ref().filter(|_| full > 0) {
+            let (xs_b, us_b, out_b) = (&xs[..full * s], &us[..full * m], &mut out[..full]);
+            let mut done = false;
+            #[cfg(target_arch = "x86_64")]
+            {
+                use std::arch::is_x86_feature_detected as has;
+                if has!("avx512f") {
+                    // SAFETY: the CPU has the feature the function is compiled for.
+                    unsafe { blocks_avx512(self, c, xs_b, us_b, s, m, out_b) };
+                    done = true;
+                } else if has!("avx2") && has!("fma") {
+                    // SAFETY: as above.
+                    unsafe { blocks_avx2(self, c, xs_b, us_b, s, m, out_b) };
+                    done = true;
+                }
+            }
+            if !done {
+                for (b, o) in out_b.chunks_exact_mut(BLOCK).enumerate() {
+                    let xb = &xs_b[b * BLOCK * s..(b + 1) * BLOCK * s];
+                    let ub = &us_b[b * BLOCK * m..(b + 1) * BLOCK * m];
+                    self.block(
+                        c,
+                        xb,
+                        ub,
+                        s,
+                        m,
+                        o,
+                        |base, col| gather_lanes(base, s, col),
+                        |base, col| gather_lanes(base, m, col),
+                    );
+                }
+            }
+        }
+        if full < n {
+            with_wide_vectors(
+                #[inline(always)]
+                || {
+                    self.stage_rows_by_row(
+                        &xs[full * s..n * s],
+                        &us[full * m..n * m],
+                        s,
+                        m,
+                        &mut out[full..],
+                    )
+                },
+            );
+        }
+    }
+
+    /// One block: `out[l] = c(x_l, u_l)` for the [`BLOCK`] rows of `xs` (BLOCK × s) and
+    /// `us` (BLOCK × m); `gx(xs, j)` / `gu(us, j)` give column j of the block's rows.
+    #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
+    fn block(
+        &self,
+        c: &Columns,
+        xs: &[f32],
+        us: &[f32],
+        s: usize,
+        m: usize,
+        out: &mut [f32],
+        gx: impl Fn(&[f32], usize) -> [f32; BLOCK],
+        gu: impl Fn(&[f32], usize) -> [f32; BLOCK],
+    ) {
+        let nl = self.logs.len().min(MAX_LOGS);
+        let mut quad = [0f32; BLOCK];
+        let mut dist = [[0f32; BLOCK]; MAX_LOGS];
+        for (e, (&j, (&t, &w))) in c.col.iter().zip(c.target.iter().zip(&c.wq)).enumerate() {
+            let v = gx(xs, j);
+            let mut d2 = [0f32; BLOCK];
+            for l in 0..BLOCK {
+                let d = v[l] - t;
+                d2[l] = d * d;
+                quad[l] += w * d2[l];
+            }
+            for (dk, &mu) in dist[..nl].iter_mut().zip(&c.mult[e * nl..(e + 1) * nl]) {
+                for l in 0..BLOCK {
+                    dk[l] += mu * d2[l];
+                }
+            }
+        }
+        for (&j, &w) in c.ucol.iter().zip(&c.wu) {
+            let v = gu(us, j);
+            for l in 0..BLOCK {
+                quad[l] += w * v[l] * v[l];
+            }
+        }
+        let mut valid = true;
+        for (dk, &(_, _, w, alpha)) in dist[..nl].iter().zip(&self.logs) {
+            for l in 0..BLOCK {
+                let a = dk[l] + alpha;
+                valid &= ln_poly_valid(a);
+                quad[l] += w * ln_poly(a);
+            }
+        }
+        out.copy_from_slice(&quad[..out.len()]);
+        if !valid {
+            // Rare (a non-finite state): redo the block row by row with the standard
+            // logarithm where the polynomial does not apply.
+            for (l, o) in out.iter_mut().enumerate() {
+                *o = self.stage(&xs[l * s..(l + 1) * s], &us[l * m..(l + 1) * m]);
+            }
+        }
+    }
+}
+
+/// Largest row stride the gathers' 32-bit lane offsets take (wider rows go row by row).
+const GATHER_MAX: usize = (i32::MAX as usize) / BLOCK;
+
+/// Column `col` of the [`BLOCK`] rows of stride `stride` in `base`, one lane per row.
+#[inline(always)]
+fn gather_lanes(base: &[f32], stride: usize, col: usize) -> [f32; BLOCK] {
+    let mut v = [0f32; BLOCK];
+    for (l, v) in v.iter_mut().enumerate() {
+        *v = base[l * stride + col];
+    }
+    v
+}
+
+/// The blocks of [`Dense::stage_rows`] with AVX-512 gathers (16 lanes).
+///
+/// # Safety
+/// The CPU must have AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn blocks_avx512(
+    d: &Dense,
+    c: &Columns,
+    xs: &[f32],
+    us: &[f32],
+    s: usize,
+    m: usize,
+    out: &mut [f32],
+) {
+    use std::arch::x86_64::*;
+    let lanes = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+    let offsets = |stride: usize| _mm512_mullo_epi32(lanes, _mm512_set1_epi32(stride as i32));
+    let (ox, ou) = (offsets(s), offsets(m));
+    let gather = |base: &[f32], stride: usize, off: __m512i, col: usize| -> [f32; BLOCK] {
+        if col < stride && base.len() >= BLOCK * stride {
+            // SAFETY: lane l reads base[l · stride + col], in bounds by the check above.
+            unsafe {
+                std::mem::transmute::<__m512, [f32; BLOCK]>(_mm512_i32gather_ps::<4>(
+                    off,
+                    base.as_ptr().add(col),
+                ))
+            }
+        } else {
+            gather_lanes(base, stride, col)
+        }
+    };
+    for (b, o) in out.chunks_exact_mut(BLOCK).enumerate() {
+        let xb = &xs[b * BLOCK * s..(b + 1) * BLOCK * s];
+        let ub = &us[b * BLOCK * m..(b + 1) * BLOCK * m];
+        d.block(
+            c,
+            xb,
+            ub,
+            s,
+            m,
+            o,
+            |base, col| gather(base, s, ox, col),
+            |base, col| gather(base, m, ou, col),
+        );
+    }
+}
+
+/// The blocks of [`Dense::stage_rows`] with AVX2 gathers (two of 8 lanes per column).
+///
+/// # Safety
+/// The CPU must have AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn blocks_avx2(
+    d: &Dense,
+    c: &Columns,
+    xs: &[f32],
+    us: &[f32],
+    s: usize,
+    m: usize,
+    out: &mut [f32],
+) {
+    use std::arch::x86_64::*;
+    let lanes = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+    let offsets = |stride: usize| _mm256_mullo_epi32(lanes, _mm256_set1_epi32(stride as i32));
+    let (ox, ou) = (offsets(s), offsets(m));
+    let gather = |base: &[f32], stride: usize, off: __m256i, col: usize| -> [f32; BLOCK] {
+        if col < stride && base.len() >= BLOCK * stride {
+            // SAFETY: lane l of half h reads base[(8h + l) · stride + col], in bounds by
+            // the check above.
+            unsafe {
+                let p = base.as_ptr().add(col);
+                let lo = _mm256_i32gather_ps::<4>(p, off);
+                let hi = _mm256_i32gather_ps::<4>(p.add(8 * stride), off);
+                std::mem::transmute::<[__m256; 2], [f32; BLOCK]>([lo, hi])
+            }
+        } else {
+            gather_lanes(base, stride, col)
+        }
+    };
+    for (b, o) in out.chunks_exact_mut(BLOCK).enumerate() {
+        let xb = &xs[b * BLOCK * s..(b + 1) * BLOCK * s];
+        let ub = &us[b * BLOCK * m..(b + 1) * BLOCK * m];
+        d.block(
+            c,
+            xb,
+            ub,
+            s,
+            m,
+            o,
+            |base, col| gather(base, s, ox, col),
+            |base, col| gather(base, m, ou, col),
+        );
     }
 }
 
@@ -516,10 +831,7 @@ impl Cost {
         let (s, m) = (self.state_dim, self.action_dim);
         if let Some(d) = &self.dense {
             let n = n.min(out.len());
-            with_wide_vectors(
-                #[inline(always)]
-                || d.stage_rows(&xs[..n * s], &us[..n * m], s, m, &mut out[..n]),
-            );
+            d.stage_rows(&xs[..n * s], &us[..n * m], s, m, &mut out[..n]);
             return;
         }
         for (i, o) in out.iter_mut().enumerate().take(n) {
@@ -563,5 +875,144 @@ impl Cost {
                 }
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn insertion() -> Cost {
+        let p = [14usize, 15, 16, 17, 18, 19, 20, 21, 22];
+        let pt = vec![
+            0.4001f32, 0.0, 0.0218, 0.4001, 0.0, 0.0718, 0.4001, 0.0, 0.1218,
+        ];
+        let cfg = CostConfig {
+            terms: vec![
+                CostTerm::StateQuadratic {
+                    indices: p.to_vec(),
+                    target: Some(pt.clone()),
+                    weight: 1.0,
+                    weights: None,
+                },
+                CostTerm::StateQuadratic {
+                    indices: (0..7).collect(),
+                    target: Some(vec![-0.4418, 2.3409, 2.2246, 1.0392, -2.5351, 1.5942, 0.0]),
+                    weight: 1.0,
+                    weights: None,
+                },
+                CostTerm::StateQuadratic {
+                    indices: (7..14).collect(),
+                    target: None,
+                    weight: 0.02,
+                    weights: None,
+                },
+                CostTerm::ActionQuadratic {
+                    weight: 0.001,
+                    weights: None,
+                },
+                CostTerm::LogDistance {
+                    indices: p.to_vec(),
+                    target: pt,
+                    weight: 1.0,
+                    alpha: 1e-5,
+                },
+            ],
+        };
+        Cost::new(&cfg, 23, 7).expect("valid")
+    }
+
+    fn rows(n: usize, s: usize, m: usize) -> (Vec<f32>, Vec<f32>) {
+        let xs = (0..n * s)
+            .map(|i| ((i * 37 % 101) as f32) * 0.03 - 1.5)
+            .collect();
+        let us = (0..n * m).map(|i| ((i * 13 % 29) as f32) - 14.0).collect();
+        (xs, us)
+    }
+
+    /// Every block implementation (AVX-512, AVX2 where the CPU has them, the portable
+    /// one) gives the row-by-row values, to float rounding, NaN rows included.
+    #[test]
+    fn cost_blocks_agree_with_rows() {
+        let cost = insertion();
+        let d = cost.dense.as_ref().expect("dense");
+        let c = d.cols.as_ref().expect("columns");
+        let (s, m, n) = (23, 7, 48);
+        let (mut xs, us) = rows(n, s, m);
+        xs[5 * s + 16] = f32::NAN;
+        let mut want = vec![0f32; n];
+        d.stage_rows_by_row(&xs, &us, s, m, &mut want);
+        let check = |got: &[f32], what: &str| {
+            for (r, (g, w)) in got.iter().zip(&want).enumerate() {
+                assert!(
+                    (g.is_nan() && w.is_nan()) || (g - w).abs() <= 1e-5 * w.abs().max(1.0),
+                    "{what} row {r}: {g} vs {w}"
+                );
+            }
+        };
+        let mut got = vec![0f32; n];
+        for (b, o) in got.chunks_exact_mut(BLOCK).enumerate() {
+            let xb = &xs[b * BLOCK * s..(b + 1) * BLOCK * s];
+            let ub = &us[b * BLOCK * m..(b + 1) * BLOCK * m];
+            d.block(
+                c,
+                xb,
+                ub,
+                s,
+                m,
+                o,
+                |base, col| gather_lanes(base, s, col),
+                |base, col| gather_lanes(base, m, col),
+            );
+        }
+        check(&got, "portable");
+        #[cfg(target_arch = "x86_64")]
+        {
+            use std::arch::is_x86_feature_detected as has;
+            if has!("avx2") && has!("fma") {
+                got.fill(0.0);
+                // SAFETY: the CPU has the features.
+                unsafe { blocks_avx2(d, c, &xs, &us, s, m, &mut got) };
+                check(&got, "avx2");
+            }
+            if has!("avx512f") {
+                got.fill(0.0);
+                // SAFETY: the CPU has the feature.
+                unsafe { blocks_avx512(d, c, &xs, &us, s, m, &mut got) };
+                check(&got, "avx512");
+            }
+        }
+    }
+
+    /// A/B timing of the insertion cost over one shooting plan's rows (K·H = 20000),
+    /// row-by-row against rows-in-lanes, interleaved. `cargo test --release --lib
+    /// cost_ab -- --ignored --nocapture`.
+    #[test]
+    #[ignore]
+    fn cost_ab_timing() {
+        let cost = insertion();
+        let d = cost.dense.as_ref().expect("dense");
+        let (s, m) = (23, 7);
+        let (xs, us) = rows(20_000, s, m);
+        let mut out = vec![0f32; 48];
+        let (mut a, mut b) = (Vec::new(), Vec::new());
+        for _ in 0..41 {
+            let t = std::time::Instant::now();
+            for (xc, uc) in xs.chunks(48 * s).zip(us.chunks(48 * m)) {
+                with_wide_vectors(|| d.stage_rows_by_row(xc, uc, s, m, &mut out[..xc.len() / s]));
+            }
+            a.push(t.elapsed().as_secs_f64() * 1e3);
+            let t = std::time::Instant::now();
+            for (xc, uc) in xs.chunks(48 * s).zip(us.chunks(48 * m)) {
+                d.stage_rows(xc, uc, s, m, &mut out[..xc.len() / s]);
+            }
+            b.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+        a.sort_by(f64::total_cmp);
+        b.sort_by(f64::total_cmp);
+        println!(
+            "row-by-row median {:.3} ms, rows-in-lanes median {:.3} ms",
+            a[20], b[20]
+        );
     }
 }
