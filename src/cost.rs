@@ -209,7 +209,7 @@ impl Columns {
                 c.col.push(j);
                 c.target.push(t);
                 c.wq.push(0.0);
-                c.mult.extend(std::iter::repeat(0.0).take(nl));
+                c.mult.extend(std::iter::repeat_n(0.0, nl));
                 c.col.len() - 1
             })
         };
@@ -538,8 +538,25 @@ impl Dense {
                 quad[l] += w * v[l] * v[l];
             }
         }
+        self.finish(quad, &dist[..nl], xs, us, s, m, out);
+    }
+
+    /// The end of a block: `out[l] = quad[l] + Σ_k w_k · ln(dist[k][l] + α_k)`, the
+    /// block redone row by row when a logarithm's argument is not positive and finite.
+    #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
+    fn finish(
+        &self,
+        mut quad: [f32; BLOCK],
+        dist: &[[f32; BLOCK]],
+        xs: &[f32],
+        us: &[f32],
+        s: usize,
+        m: usize,
+        out: &mut [f32],
+    ) {
         let mut valid = true;
-        for (dk, &(_, _, w, alpha)) in dist[..nl].iter().zip(&self.logs) {
+        for (dk, &(_, _, w, alpha)) in dist.iter().zip(&self.logs) {
             for l in 0..BLOCK {
                 let a = dk[l] + alpha;
                 valid &= ln_poly_valid(a);
@@ -586,35 +603,51 @@ unsafe fn blocks_avx512(
     out: &mut [f32],
 ) {
     use std::arch::x86_64::*;
+    let nl = d.logs.len().min(MAX_LOGS);
     let lanes = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
-    let offsets = |stride: usize| _mm512_mullo_epi32(lanes, _mm512_set1_epi32(stride as i32));
-    let (ox, ou) = (offsets(s), offsets(m));
-    let gather = |base: &[f32], stride: usize, off: __m512i, col: usize| -> [f32; BLOCK] {
-        if col < stride && base.len() >= BLOCK * stride {
-            // SAFETY: lane l reads base[l · stride + col], in bounds by the check above.
-            unsafe {
-                std::mem::transmute::<__m512, [f32; BLOCK]>(_mm512_i32gather_ps::<4>(
-                    off,
-                    base.as_ptr().add(col),
-                ))
-            }
-        } else {
-            gather_lanes(base, stride, col)
-        }
-    };
+    let ox = _mm512_mullo_epi32(lanes, _mm512_set1_epi32(s as i32));
+    let ou = _mm512_mullo_epi32(lanes, _mm512_set1_epi32(m as i32));
+    let x_ok = c.col.iter().all(|&j| j < s);
+    let u_ok = c.ucol.iter().all(|&j| j < m);
     for (b, o) in out.chunks_exact_mut(BLOCK).enumerate() {
         let xb = &xs[b * BLOCK * s..(b + 1) * BLOCK * s];
         let ub = &us[b * BLOCK * m..(b + 1) * BLOCK * m];
-        d.block(
-            c,
-            xb,
-            ub,
-            s,
-            m,
-            o,
-            |base, col| gather(base, s, ox, col),
-            |base, col| gather(base, m, ou, col),
-        );
+        if !(x_ok && u_ok && xb.len() == BLOCK * s && ub.len() == BLOCK * m) {
+            d.block(
+                c,
+                xb,
+                ub,
+                s,
+                m,
+                o,
+                |base, col| gather_lanes(base, s, col),
+                |base, col| gather_lanes(base, m, col),
+            );
+            continue;
+        }
+        let mut quad = _mm512_setzero_ps();
+        let mut dist = [_mm512_setzero_ps(); MAX_LOGS];
+        for (e, (&j, (&t, &w))) in c.col.iter().zip(c.target.iter().zip(&c.wq)).enumerate() {
+            // SAFETY: lane l reads xb[l · s + j], j < s (checked above), xb BLOCK × s.
+            let v = unsafe { _mm512_i32gather_ps::<4>(ox, xb.as_ptr().add(j)) };
+            let dv = _mm512_sub_ps(v, _mm512_set1_ps(t));
+            let d2 = _mm512_mul_ps(dv, dv);
+            quad = _mm512_fmadd_ps(_mm512_set1_ps(w), d2, quad);
+            for (dk, &mu) in dist[..nl].iter_mut().zip(&c.mult[e * nl..(e + 1) * nl]) {
+                *dk = _mm512_fmadd_ps(_mm512_set1_ps(mu), d2, *dk);
+            }
+        }
+        for (&j, &w) in c.ucol.iter().zip(&c.wu) {
+            // SAFETY: lane l reads ub[l · m + j], j < m (checked above), ub BLOCK × m.
+            let v = unsafe { _mm512_i32gather_ps::<4>(ou, ub.as_ptr().add(j)) };
+            quad = _mm512_fmadd_ps(_mm512_mul_ps(_mm512_set1_ps(w), v), v, quad);
+        }
+        let mut dl = [[0f32; BLOCK]; MAX_LOGS];
+        for (a, v) in dl[..nl].iter_mut().zip(&dist[..nl]) {
+            *a = std::mem::transmute::<__m512, [f32; BLOCK]>(*v);
+        }
+        let q = std::mem::transmute::<__m512, [f32; BLOCK]>(quad);
+        d.finish(q, &dl[..nl], xb, ub, s, m, o);
     }
 }
 
@@ -994,7 +1027,7 @@ mod tests {
         let d = cost.dense.as_ref().expect("dense");
         let (s, m) = (23, 7);
         let (xs, us) = rows(20_000, s, m);
-        let mut out = vec![0f32; 48];
+        let mut out = [0f32; 48];
         let (mut a, mut b) = (Vec::new(), Vec::new());
         for _ in 0..41 {
             let t = std::time::Instant::now();
