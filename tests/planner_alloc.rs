@@ -1,6 +1,9 @@
 //! After the first call, `plan()` allocates nothing but the returned action (one vector
 //! of m floats), on one thread or several: every buffer is the planner's and reused. Counted with a global
-//! allocator; this file holds one test so that no other test allocates meanwhile.
+//! allocator. The file is its own program (`harness = false` in Cargo.toml): under
+//! libtest the harness's main thread allocates while it sets up, at a time set by the OS
+//! scheduler, and on a loaded machine that landed inside the measured plans (5 and 12
+//! "allocations" in 8 of 15 runs beside two busy loops). Here nothing else runs.
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -33,7 +36,37 @@ unsafe impl GlobalAlloc for Counting {
 #[global_allocator]
 static GLOBAL: Counting = Counting;
 
-#[test]
+fn main() {
+    // `cargo test` passes its own arguments (filters, --test-threads); a filter that
+    // does not match this check skips it, like libtest would.
+    // Options are ignored, with the value of those libtest reads as a separate word.
+    let mut args = Vec::new();
+    let mut words = std::env::args().skip(1);
+    while let Some(a) = words.next() {
+        if [
+            "--test-threads",
+            "--skip",
+            "--color",
+            "--format",
+            "--logfile",
+            "-Z",
+        ]
+        .contains(&a.as_str())
+        {
+            words.next();
+        } else if !a.starts_with('-') {
+            args.push(a);
+        }
+    }
+    let name = "plan_allocates_only_its_result";
+    if args.iter().any(|f| !name.contains(f.as_str())) && !args.is_empty() {
+        println!("{name}: skipped (filter)");
+        return;
+    }
+    plan_allocates_only_its_result();
+    println!("{name}: ok");
+}
+
 fn plan_allocates_only_its_result() {
     let mut rng = Pcg64Mcg::seed_from_u64(1);
     let mlp = Mlp::init(&[39, 64, 32], WeightInit::GlorotUniform, &mut rng);

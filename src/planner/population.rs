@@ -158,6 +158,8 @@ pub(crate) struct Population {
     pool: Pool,
     /// All K costs, gathered from the blocks after a rollout.
     costs: Vec<f32>,
+    /// Whether every thread's rollout buffers have been sized.
+    warmed: bool,
 }
 
 /// Mixes a block index into a call's seed (SplitMix64's increment), so each block has its
@@ -195,6 +197,7 @@ impl Population {
             blocks,
             pool,
             costs: vec![0.0; k],
+            warmed: false,
         }
     }
 
@@ -210,6 +213,19 @@ impl Population {
         sampler: &S,
     ) {
         let (h, m) = (self.horizon, self.m);
+        if !self.warmed {
+            // Size every thread's buffers with one block now: blocks go to whichever
+            // thread is free, so on a busy machine a thread may get none in the first
+            // call and would otherwise grow its buffers (allocate) in a later one.
+            if let Some(cell) = self.blocks.first_mut() {
+                let block = cell.get_mut().unwrap_or_else(|e| e.into_inner());
+                for sc in &mut self.scratch {
+                    let sc = sc.get_mut().unwrap_or_else(|e| e.into_inner());
+                    model.costs(cost, x0, &block.seqs, block.len, h, m, &mut block.costs, sc);
+                }
+            }
+            self.warmed = true;
+        }
         let next = AtomicUsize::new(0);
         let (blocks, scratch) = (&self.blocks, &self.scratch);
         // Each thread takes the next untaken block until none is left, so a thread that
