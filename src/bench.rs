@@ -139,29 +139,6 @@ struct Task {
     planners: Vec<(PlannerConfig, Option<f64>)>,
 }
 
-const INSERTION_COST: &str = r#"
-[[terms]]
-kind = "state_quadratic"
-indices = [14, 15, 16, 17, 18, 19, 20, 21, 22]
-target = [0.5, 0.1, 0.3, 0.5, 0.12, 0.3, 0.5, 0.1, 0.32]
-[[terms]]
-kind = "state_quadratic"
-indices = [0, 1, 2, 3, 4, 5, 6]
-target = [0.1, -0.4, 0.2, 0.3, 0.0, 0.5, -0.1]
-[[terms]]
-kind = "state_quadratic"
-indices = [7, 8, 9, 10, 11, 12, 13]
-weight = 0.02
-[[terms]]
-kind = "action_quadratic"
-weight = 0.001
-[[terms]]
-kind = "log_distance"
-indices = [14, 15, 16, 17, 18, 19, 20, 21, 22]
-target = [0.5, 0.1, 0.3, 0.5, 0.12, 0.3, 0.5, 0.1, 0.32]
-alpha = 1e-5
-"#;
-
 const CARTPOLE_COST: &str = r#"
 [[terms]]
 kind = "state_quadratic"
@@ -242,7 +219,16 @@ fn tasks() -> Result<Vec<Task>, BenchError> {
         name: "insertion",
         layers: vec![39, 64, 32],
         model: model(32, 7, 64)?,
-        cost: cost(INSERTION_COST, 32, 7)?,
+        // Eq. 4.16 with arbitrary targets (the model's weights are random anyway).
+        cost: Cost::new(
+            &CostConfig::insertion(
+                &[0.5, 0.1, 0.3, 0.5, 0.12, 0.3, 0.5, 0.1, 0.32],
+                &[0.1, -0.4, 0.2, 0.3, 0.0, 0.5, -0.1],
+                0.001,
+            ),
+            32,
+            7,
+        )?,
         lo,
         hi,
         x0,

@@ -134,13 +134,12 @@ impl Controller {
                 predicted_cost: 0.0,
             };
         };
-        let draw = self.uniform(pd.noise);
+        // w_k: the uniform draw, centred on the middle of the bounds.
+        let mut centred = self.uniform(pd.noise);
         let t = &self.config.task;
-        let centred: Vec<f64> = draw
-            .iter()
-            .enumerate()
-            .map(|(j, w)| w - 0.5 * (t.action_low[j] + t.action_high[j]))
-            .collect();
+        for (j, w) in centred.iter_mut().enumerate() {
+            *w -= 0.5 * (t.action_low[j] + t.action_high[j]);
+        }
         // n_k = ρ n_{k-1} + √(1 − ρ²) w_k: the same spread per step, persisting ~1/(1 − ρ).
         let rho = pd.noise_correlation;
         if self.pd_noise.len() == m {

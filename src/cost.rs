@@ -80,6 +80,48 @@ pub struct CostConfig {
     pub terms: Vec<CostTerm>,
 }
 
+impl CostConfig {
+    /// The thesis' insertion cost over the state [q (7), q̇ (7), p (9: tip, middle, top),
+    /// …]: ‖p − p_r‖² + ‖q − q_r‖² + 0.02 ‖q̇‖² + `action_weight` ‖u‖² +
+    /// log(‖p − p_r‖² + 1e-5) — eq. 4.16 with `action_weight` 0.001, eq. 4.17 with 0.05.
+    /// The configs/insertion-*.toml files spell out the same terms.
+    pub fn insertion(p_r: &[f32; 9], q_r: &[f32; 7], action_weight: f32) -> CostConfig {
+        let p: Vec<usize> = (14..23).collect();
+        CostConfig {
+            terms: vec![
+                CostTerm::StateQuadratic {
+                    indices: p.clone(),
+                    target: Some(p_r.to_vec()),
+                    weight: 1.0,
+                    weights: None,
+                },
+                CostTerm::StateQuadratic {
+                    indices: (0..7).collect(),
+                    target: Some(q_r.to_vec()),
+                    weight: 1.0,
+                    weights: None,
+                },
+                CostTerm::StateQuadratic {
+                    indices: (7..14).collect(),
+                    target: None,
+                    weight: 0.02,
+                    weights: None,
+                },
+                CostTerm::ActionQuadratic {
+                    weight: action_weight,
+                    weights: None,
+                },
+                CostTerm::LogDistance {
+                    indices: p,
+                    target: p_r.to_vec(),
+                    weight: 1.0,
+                    alpha: 1e-5,
+                },
+            ],
+        }
+    }
+}
+
 /// A configuration the cost cannot be built from.
 #[derive(Debug, Error)]
 pub enum CostError {
@@ -468,20 +510,7 @@ impl Dense {
                 }
             }
             if !done {
-                for (b, o) in out_b.chunks_exact_mut(BLOCK).enumerate() {
-                    let xb = &xs_b[b * BLOCK * s..(b + 1) * BLOCK * s];
-                    let ub = &us_b[b * BLOCK * m..(b + 1) * BLOCK * m];
-                    self.block(
-                        c,
-                        xb,
-                        ub,
-                        s,
-                        m,
-                        o,
-                        |base, col| gather_lanes(base, s, col),
-                        |base, col| gather_lanes(base, m, col),
-                    );
-                }
+                blocks_portable(self, c, xs_b, us_b, s, m, out_b);
             }
         }
         if full < n {
@@ -587,6 +616,33 @@ fn gather_lanes(base: &[f32], stride: usize, col: usize) -> [f32; BLOCK] {
     v
 }
 
+/// Full blocks of [`BLOCK`] rows, each column gathered lane by lane (no SIMD gathers):
+/// the version for CPUs without AVX2 and for blocks the gather versions cannot take.
+fn blocks_portable(
+    d: &Dense,
+    c: &Columns,
+    xs: &[f32],
+    us: &[f32],
+    s: usize,
+    m: usize,
+    out: &mut [f32],
+) {
+    for (b, o) in out.chunks_exact_mut(BLOCK).enumerate() {
+        let xb = &xs[b * BLOCK * s..(b + 1) * BLOCK * s];
+        let ub = &us[b * BLOCK * m..(b + 1) * BLOCK * m];
+        d.block(
+            c,
+            xb,
+            ub,
+            s,
+            m,
+            o,
+            |base, col| gather_lanes(base, s, col),
+            |base, col| gather_lanes(base, m, col),
+        );
+    }
+}
+
 /// The blocks of [`Dense::stage_rows`] with AVX-512 gathers (16 lanes).
 ///
 /// # Safety
@@ -613,16 +669,7 @@ unsafe fn blocks_avx512(
         let xb = &xs[b * BLOCK * s..(b + 1) * BLOCK * s];
         let ub = &us[b * BLOCK * m..(b + 1) * BLOCK * m];
         if !(x_ok && u_ok && xb.len() == BLOCK * s && ub.len() == BLOCK * m) {
-            d.block(
-                c,
-                xb,
-                ub,
-                s,
-                m,
-                o,
-                |base, col| gather_lanes(base, s, col),
-                |base, col| gather_lanes(base, m, col),
-            );
+            blocks_portable(d, c, xb, ub, s, m, o);
             continue;
         }
         let mut quad = _mm512_setzero_ps();
@@ -916,42 +963,13 @@ mod tests {
     use super::*;
 
     fn insertion() -> Cost {
-        let p = [14usize, 15, 16, 17, 18, 19, 20, 21, 22];
-        let pt = vec![
-            0.4001f32, 0.0, 0.0218, 0.4001, 0.0, 0.0718, 0.4001, 0.0, 0.1218,
-        ];
-        let cfg = CostConfig {
-            terms: vec![
-                CostTerm::StateQuadratic {
-                    indices: p.to_vec(),
-                    target: Some(pt.clone()),
-                    weight: 1.0,
-                    weights: None,
-                },
-                CostTerm::StateQuadratic {
-                    indices: (0..7).collect(),
-                    target: Some(vec![-0.4418, 2.3409, 2.2246, 1.0392, -2.5351, 1.5942, 0.0]),
-                    weight: 1.0,
-                    weights: None,
-                },
-                CostTerm::StateQuadratic {
-                    indices: (7..14).collect(),
-                    target: None,
-                    weight: 0.02,
-                    weights: None,
-                },
-                CostTerm::ActionQuadratic {
-                    weight: 0.001,
-                    weights: None,
-                },
-                CostTerm::LogDistance {
-                    indices: p.to_vec(),
-                    target: pt,
-                    weight: 1.0,
-                    alpha: 1e-5,
-                },
+        let cfg = CostConfig::insertion(
+            &[
+                0.4001, 0.0, 0.0218, 0.4001, 0.0, 0.0718, 0.4001, 0.0, 0.1218,
             ],
-        };
+            &[-0.4418, 2.3409, 2.2246, 1.0392, -2.5351, 1.5942, 0.0],
+            0.001,
+        );
         Cost::new(&cfg, 23, 7).expect("valid")
     }
 
@@ -984,20 +1002,7 @@ mod tests {
             }
         };
         let mut got = vec![0f32; n];
-        for (b, o) in got.chunks_exact_mut(BLOCK).enumerate() {
-            let xb = &xs[b * BLOCK * s..(b + 1) * BLOCK * s];
-            let ub = &us[b * BLOCK * m..(b + 1) * BLOCK * m];
-            d.block(
-                c,
-                xb,
-                ub,
-                s,
-                m,
-                o,
-                |base, col| gather_lanes(base, s, col),
-                |base, col| gather_lanes(base, m, col),
-            );
-        }
+        blocks_portable(d, c, &xs, &us, s, m, &mut got);
         check(&got, "portable");
         #[cfg(target_arch = "x86_64")]
         {

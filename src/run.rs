@@ -220,6 +220,12 @@ fn append_line(path: &Path, header: &str, line: &str) -> Result<()> {
     Ok(())
 }
 
+/// The model file trained for `iteration` in run directory `dir`.
+fn model_path(dir: &Path, iteration: i32) -> PathBuf {
+    dir.join("models")
+        .join(format!("model-{iteration:03}.json"))
+}
+
 /// The runner's view of the children and the bus.
 struct Session {
     lcm: Lcm,
@@ -397,10 +403,7 @@ impl Session {
 
     /// Trains the iteration's model in a child and waits until the controller loaded it.
     fn train(&mut self, iteration: i32) -> Result<(f64, f64, i64, f64)> {
-        let model = self
-            .dir
-            .join("models")
-            .join(format!("model-{iteration:03}.json"));
+        let model = model_path(&self.dir, iteration);
         let cfg = self.dir.join("config.toml");
         let mut args = vec![
             "train".to_string(),
@@ -413,10 +416,7 @@ impl Session {
             iteration.to_string(),
         ];
         // Warm start from the previous iteration's model (the first trains from scratch).
-        let previous = self
-            .dir
-            .join("models")
-            .join(format!("model-{:03}.json", iteration - 1));
+        let previous = model_path(&self.dir, iteration - 1);
         if self.config.model.warm_start && previous.is_file() {
             args.push("--init".into());
             args.push(previous.display().to_string());
@@ -874,8 +874,7 @@ fn run_loop(
         sum.compute_ms_std = std / 1000.0;
         let rows = dataset::read_rows(&s.dir.join("dataset.csv"), n, m)?;
         sum.dataset_rows = rows.len();
-        let model_path = s.dir.join("models").join(format!("model-{it:03}.json"));
-        let model = crate::model::file::load(&model_path)?;
+        let model = crate::model::file::load(&model_path(&s.dir, it))?;
         let (e1, eh) = crate::evaluate::prediction_errors(&model, &rows, it, cfg.planner.horizon());
         sum.prediction_error = e1;
         sum.prediction_error_horizon = eh;

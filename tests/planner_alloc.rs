@@ -37,9 +37,9 @@ unsafe impl GlobalAlloc for Counting {
 static GLOBAL: Counting = Counting;
 
 fn main() {
-    // `cargo test` passes its own arguments (filters, --test-threads); a filter that
-    // does not match this check skips it, like libtest would.
-    // Options are ignored, with the value of those libtest reads as a separate word.
+    // `cargo test` passes its own arguments (filters, --test-threads): a filter that does
+    // not match this check skips it, like libtest would; options are ignored, with the
+    // value of those libtest reads as a separate word.
     let mut args = Vec::new();
     let mut words = std::env::args().skip(1);
     while let Some(a) = words.next() {
@@ -59,7 +59,7 @@ fn main() {
         }
     }
     let name = "plan_allocates_only_its_result";
-    if args.iter().any(|f| !name.contains(f.as_str())) && !args.is_empty() {
+    if args.iter().any(|f| !name.contains(f.as_str())) {
         println!("{name}: skipped (filter)");
         return;
     }

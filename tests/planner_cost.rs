@@ -128,29 +128,15 @@ alpha = 1e-2
 }
 
 /// The thesis' insertion cost (eq. 4.16) on a 23-dimensional state and 7 torques.
-const INSERTION: &str = r#"
-[[terms]]
-kind = "state_quadratic"
-indices = [14, 15, 16, 17, 18, 19, 20, 21, 22]
-target = [0.4001, 0.0, 0.0218, 0.4001, 0.0, 0.0718, 0.4001, 0.0, 0.1218]
-[[terms]]
-kind = "state_quadratic"
-indices = [0, 1, 2, 3, 4, 5, 6]
-target = [-0.4418, 2.3409, 2.2246, 1.0392, -2.5351, 1.5942, 0.0]
-[[terms]]
-kind = "state_quadratic"
-indices = [7, 8, 9, 10, 11, 12, 13]
-weight = 0.02
-[[terms]]
-kind = "action_quadratic"
-weight = 0.001
-[[terms]]
-kind = "log_distance"
-indices = [14, 15, 16, 17, 18, 19, 20, 21, 22]
-target = [0.4001, 0.0, 0.0218, 0.4001, 0.0, 0.0718, 0.4001, 0.0, 0.1218]
-weight = 1.0
-alpha = 1e-5
-"#;
+fn insertion() -> CostConfig {
+    CostConfig::insertion(
+        &[
+            0.4001, 0.0, 0.0218, 0.4001, 0.0, 0.0718, 0.4001, 0.0, 0.1218,
+        ],
+        &[-0.4418, 2.3409, 2.2246, 1.0392, -2.5351, 1.5942, 0.0],
+        0.001,
+    )
+}
 
 /// c(x, u) straight from the config's terms, in f64.
 fn reference(cfg: &CostConfig, x: &[f32], u: &[f32]) -> f64 {
@@ -264,7 +250,7 @@ fn random_cost(rng: &mut rand_pcg::Pcg64Mcg, s: usize, m: usize) -> CostConfig {
 fn stage_batch_matches_scalar_for_any_row_count() {
     use rand::{Rng, SeedableRng};
     let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(7);
-    let insertion: CostConfig = toml::from_str(INSERTION).expect("parse");
+    let insertion = insertion();
     let mut cases = vec![(insertion, 23, 7)];
     for _ in 0..12 {
         let (s, m) = (rng.gen_range(1..40), rng.gen_range(1..9));
@@ -299,7 +285,7 @@ fn stage_batch_matches_scalar_for_any_row_count() {
 /// target (distance 0) is finite.
 #[test]
 fn stage_batch_non_finite_rows_stay_in_their_row() {
-    let cfg: CostConfig = toml::from_str(INSERTION).expect("parse");
+    let cfg = insertion();
     let (s, m, n) = (30usize, 7usize, 48usize);
     let cost = Cost::new(&cfg, s, m).expect("valid");
     let mut xs: Vec<f32> = (0..n * s)

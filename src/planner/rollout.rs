@@ -336,17 +336,14 @@ mod tests {
         DynamicsModel::new(s, m, input, output, mlp).expect("model")
     }
 
+    /// Layer widths: tiled (64, 32, 16) and ones that take the sgemm path (5 → 12 → 4).
+    const SHAPES: [&[usize]; 4] = [&[39, 64, 32], &[9, 16, 32, 7], &[5, 12, 4], &[6, 4]];
+
     #[test]
     fn the_folded_rollout_matches_the_model_step() {
         let mut rng = Pcg64Mcg::seed_from_u64(8);
-        // Tiled widths (64, 32, 16) and widths that take the sgemm path (5 → 12 → 4).
-        for sizes in [
-            vec![39, 64, 32],
-            vec![9, 16, 32, 7],
-            vec![5, 12, 4],
-            vec![6, 4],
-        ] {
-            let dyn_model = model(&sizes, &mut rng);
+        for sizes in SHAPES {
+            let dyn_model = model(sizes, &mut rng);
             let (s, m) = (dyn_model.state_dim(), dyn_model.action_dim());
             let cfg: CostConfig = toml::from_str(&format!(
                 "[[terms]]\nkind = \"state_quadratic\"\nindices = [0, {}]\n\
@@ -384,13 +381,8 @@ mod tests {
     #[test]
     fn the_folded_vjp_matches_the_model_vjp() {
         let mut rng = Pcg64Mcg::seed_from_u64(9);
-        for sizes in [
-            vec![39, 64, 32],
-            vec![9, 16, 32, 7],
-            vec![5, 12, 4],
-            vec![6, 4],
-        ] {
-            let dyn_model = model(&sizes, &mut rng);
+        for sizes in SHAPES {
+            let dyn_model = model(sizes, &mut rng);
             let (s, m) = (dyn_model.state_dim(), dyn_model.action_dim());
             let x: Vec<f32> = (0..s).map(|_| rng.gen_range(-1.0..1.0)).collect();
             let u: Vec<f32> = (0..m).map(|_| rng.gen_range(-1.0..1.0)).collect();
