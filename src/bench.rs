@@ -7,6 +7,13 @@
 //! cost and the sampling are not counted). Random shooting evaluates K · H rows; CEM
 //! iterations · K · H plus H for scoring its mean; gradient descent, per step, a forward
 //! and a backward (input-gradient) pass over H rows, plus a final forward pass.
+//!
+//! The roofline is first scanned (both kernels, three row counts, before and after a
+//! task's planners). With one thread, each planner's fraction of it is then measured in
+//! the same moments as its plans: the timed plans run in chunks with a round of the
+//! fastest product between chunks, and each chunk's rate is divided by the rounds around
+//! it (this VM's speed drifts by up to 2× within seconds, so a roofline measured at
+//! another moment made the fraction swing between 49 % and 80 % for the same binary).
 
 use std::time::Instant;
 
@@ -104,7 +111,14 @@ pub struct PlannerTiming {
     pub flops_per_plan: f64,
     /// Achieved GFLOP/s at the median time.
     pub gflops: f64,
-    /// `gflops` as a fraction of the task's roofline (the faster kernel).
+    /// The roofline this planner is compared with, GFLOP/s: with one thread the median of
+    /// the roofline rounds interleaved with its plans (the faster kernel at the fastest
+    /// row count of the task's scan); with more, the task's scan ([`Roofline::gflops`]).
+    pub roofline_gflops: f64,
+    /// The planner's rate as a fraction of that roofline. With one thread, measured on the
+    /// machine at the same moment: per chunk of plans, the chunk's median rate over the
+    /// mean of the roofline rounds before and after it, the median over the chunks; with
+    /// more, `gflops / Roofline::gflops`.
     pub roofline_fraction: f64,
     /// `gflops` as a fraction of `sgemm`'s rate on the same shapes.
     pub sgemm_fraction: f64,
@@ -310,69 +324,106 @@ fn quantile(sorted: &[f64], q: f64) -> f64 {
     sorted[i]
 }
 
-/// The rate of the pure products `rows × layers[0]` through every layer on `threads`
-/// threads, each with its own rows: the median over rounds of total FLOPs / wall time,
-/// for `sgemm` and for the MLP's tiled kernel (zero bias, no activation; 0 when the
-/// widths have no tiled kernel on this CPU).
-fn product_rate(layers: &[usize], rows: usize, threads: usize) -> (f64, f64) {
-    let per_thread = rows.div_ceil(threads).max(1);
-    let mut rng = Pcg64Mcg::seed_from_u64(2);
-    let dense: Vec<Layer> = layers
-        .windows(2)
-        .map(|w| Layer {
-            inputs: w[0],
-            outputs: w[1],
-            weights: (0..w[0] * w[1]).map(|_| rng.gen_range(-0.3..0.3)).collect(),
-            bias: vec![0.0; w[1]],
-        })
-        .collect();
-    let input: Vec<f32> = (0..per_thread * layers[0])
-        .map(|_| rng.gen_range(-1.0..1.0))
-        .collect();
-    let flops = flops_per_row(layers) * (per_thread * threads) as f64;
-    // Repetitions per round: about 2 ms of work at 30 GFLOP/s per thread.
-    let reps = ((60e6 / (flops / threads as f64)).ceil() as usize).clamp(1, 100_000);
-    let run = |reps: usize, tiled: bool| {
-        let mut acts: Vec<Vec<f32>> = layers.iter().map(|w| vec![0.0; per_thread * w]).collect();
-        acts[0].copy_from_slice(&input);
-        for _ in 0..reps {
-            for (l, layer) in dense.iter().enumerate() {
+/// The pure products `rows × layers[0]` through every layer (fixed random weights, zero
+/// bias, no activation) on `threads` threads, each with its own rows: one round is about
+/// 2 ms of work at 30 GFLOP/s per thread, with `sgemm` or the MLP's tiled kernel.
+struct Products {
+    dense: Vec<Layer>,
+    layers: Vec<usize>,
+    per_thread: usize,
+    threads: usize,
+    input: Vec<f32>,
+    reps: usize,
+    /// Whether the tiled kernel takes these widths on this CPU.
+    tiled_exists: bool,
+}
+
+impl Products {
+    fn new(layers: &[usize], rows: usize, threads: usize) -> Products {
+        let per_thread = rows.div_ceil(threads).max(1);
+        let mut rng = Pcg64Mcg::seed_from_u64(2);
+        let dense: Vec<Layer> = layers
+            .windows(2)
+            .map(|w| Layer {
+                inputs: w[0],
+                outputs: w[1],
+                weights: (0..w[0] * w[1]).map(|_| rng.gen_range(-0.3..0.3)).collect(),
+                bias: vec![0.0; w[1]],
+            })
+            .collect();
+        let input: Vec<f32> = (0..per_thread * layers[0])
+            .map(|_| rng.gen_range(-1.0..1.0))
+            .collect();
+        let flops = flops_per_row(layers) * per_thread as f64;
+        let reps = ((60e6 / flops).ceil() as usize).clamp(1, 100_000);
+        let mut probe = vec![0.0; per_thread * layers[1]];
+        let tiled_exists = dense_product(per_thread, &dense[0], &input, &mut probe);
+        Products {
+            dense,
+            layers: layers.to_vec(),
+            per_thread,
+            threads,
+            input,
+            reps,
+            tiled_exists,
+        }
+    }
+
+    /// One thread's `reps` passes; returns an output value (kept from the optimiser).
+    fn passes(&self, tiled: bool) -> f32 {
+        let n = self.per_thread;
+        let mut acts: Vec<Vec<f32>> = self.layers.iter().map(|w| vec![0.0; n * w]).collect();
+        acts[0].copy_from_slice(&self.input);
+        for _ in 0..self.reps {
+            for (l, layer) in self.dense.iter().enumerate() {
                 let (done, rest) = acts.split_at_mut(l + 1);
-                if !(tiled && dense_product(per_thread, layer, &done[l], &mut rest[0])) {
-                    let (k, n) = (layer.inputs, layer.outputs);
-                    matmul(per_thread, k, n, &done[l], &layer.weights, &mut rest[0]);
+                if !(tiled && dense_product(n, layer, &done[l], &mut rest[0])) {
+                    let (k, c) = (layer.inputs, layer.outputs);
+                    matmul(n, k, c, &done[l], &layer.weights, &mut rest[0]);
                 }
             }
         }
         acts.last().map_or(0.0, |a| a[0])
-    };
-    let mut probe = vec![0.0; per_thread * layers[1]];
-    let tiled_exists = dense_product(per_thread, &dense[0], &input, &mut probe);
-    let kernels: &[bool] = if tiled_exists {
+    }
+
+    /// GFLOP/s of one round on every thread at once.
+    fn round(&self, tiled: bool) -> f64 {
+        let t = Instant::now();
+        if self.threads == 1 {
+            std::hint::black_box(self.passes(tiled));
+        } else {
+            std::thread::scope(|s| {
+                let handles: Vec<_> = (0..self.threads)
+                    .map(|_| s.spawn(|| self.passes(tiled)))
+                    .collect();
+                for h in handles {
+                    std::hint::black_box(h.join().ok());
+                }
+            });
+        }
+        let flops =
+            flops_per_row(&self.layers) * (self.per_thread * self.threads * self.reps) as f64;
+        flops / t.elapsed().as_secs_f64() / 1e9
+    }
+}
+
+/// The rate of the pure products (see [`Products`]): the median over rounds, for `sgemm`
+/// and for the MLP's tiled kernel (0 when the widths have no tiled kernel on this CPU).
+fn product_rate(layers: &[usize], rows: usize, threads: usize) -> (f64, f64) {
+    let p = Products::new(layers, rows, threads);
+    let kernels: &[bool] = if p.tiled_exists {
         &[false, true]
     } else {
         &[false]
     };
     for &tiled in kernels {
-        run(reps, tiled); // warm-up
+        p.round(tiled); // warm-up
     }
     // Rounds of the two kernels alternate, so that both see the same machine.
     let mut rates = [Vec::new(), Vec::new()];
     for _ in 0..ROUNDS {
         for &tiled in kernels {
-            let t = Instant::now();
-            if threads == 1 {
-                std::hint::black_box(run(reps, tiled));
-            } else {
-                std::thread::scope(|s| {
-                    let handles: Vec<_> =
-                        (0..threads).map(|_| s.spawn(|| run(reps, tiled))).collect();
-                    for h in handles {
-                        std::hint::black_box(h.join().ok());
-                    }
-                });
-            }
-            rates[usize::from(tiled)].push(flops * reps as f64 / t.elapsed().as_secs_f64() / 1e9);
+            rates[usize::from(tiled)].push(p.round(tiled));
         }
     }
     let mut rate = [0.0f64; 2];
@@ -387,26 +438,60 @@ fn product_rate(layers: &[usize], rows: usize, threads: usize) -> (f64, f64) {
 /// median.
 const ROUNDS: usize = 21;
 
-/// Times one planner: `warmup` plans, then `plans` timed ones from the same state.
+/// Chunks the timed plans of one planner are split into; a round of the roofline product
+/// runs before each chunk and after the last.
+const CHUNKS: usize = 20;
+
+/// One planner's timed plans, sorted, and the roofline rounds interleaved with them.
+struct Timed {
+    /// ms per plan, sorted.
+    times: Vec<f64>,
+    /// Per chunk: the chunk's median ms per plan and the mean of the two roofline rounds
+    /// around it (GFLOP/s).
+    chunks: Vec<(f64, f64)>,
+}
+
+/// Times one planner: `warmup` plans, then `plans` timed ones from the same state, in
+/// [`CHUNKS`] chunks with a round of `roof` (the roofline product, kernel `tiled`) before
+/// each chunk and after the last, so that the planner and the roofline are compared on
+/// the same machine at the same moment (a VM's speed drifts by 2× over seconds).
 fn time_planner(
     task: &Task,
     cfg: &PlannerConfig,
     opts: &BenchOptions,
-) -> Result<Vec<f64>, BenchError> {
+    roof: Option<(&Products, bool)>,
+) -> Result<Timed, BenchError> {
     let mut p = planner::build(cfg, &task.lo, &task.hi, 7)?;
     p.reset();
     for _ in 0..opts.warmup {
         std::hint::black_box(p.plan(&task.model, &task.cost, &task.x0)?);
     }
     let mut times = Vec::with_capacity(opts.plans);
-    for _ in 0..opts.plans {
-        let t = Instant::now();
-        let plan = p.plan(&task.model, &task.cost, &task.x0)?;
-        times.push(t.elapsed().as_secs_f64() * 1e3);
-        std::hint::black_box(plan);
+    let mut chunks = Vec::with_capacity(CHUNKS);
+    let per_chunk = opts.plans.div_ceil(CHUNKS).max(1);
+    // Each round follows the plans at once, on a core as busy (as warm, as clocked) as
+    // theirs: a pause before it lets a VM's idle vCPU lose its place and slows the round.
+    // Each round follows the plans at once, on a core as busy (as warm, as clocked) as
+    // theirs: a pause before it lets a VM's idle vCPU lose its place and slows the round.
+    let round = || roof.map_or(0.0, |(p, tiled)| p.round(tiled));
+    let mut before = round();
+    let mut chunk = Vec::with_capacity(per_chunk);
+    while times.len() < opts.plans {
+        chunk.clear();
+        while chunk.len() < per_chunk && times.len() + chunk.len() < opts.plans {
+            let t = Instant::now();
+            let plan = p.plan(&task.model, &task.cost, &task.x0)?;
+            chunk.push(t.elapsed().as_secs_f64() * 1e3);
+            std::hint::black_box(plan);
+        }
+        let after = round();
+        times.extend_from_slice(&chunk);
+        chunk.sort_by(f64::total_cmp);
+        chunks.push((quantile(&chunk, 0.5), 0.5 * (before + after)));
+        before = after;
     }
     times.sort_by(f64::total_cmp);
-    Ok(times)
+    Ok(Timed { times, chunks })
 }
 
 /// Runs the benchmark.
@@ -449,6 +534,13 @@ pub fn run(opts: &BenchOptions) -> Result<BenchReport, BenchError> {
             }
         };
         measure_roofline(&mut best);
+        // The interleaved roofline rounds use the kernel and row count the scan found
+        // fastest. One thread only: with more, a round's freshly started threads meet the
+        // planner pool's workers spinning down and sleeping vCPUs, and ran at 40–80 % of
+        // the scan's rate on this VM; there the scan is the roofline.
+        let tiled = best.tiled_gflops >= best.sgemm_gflops && best.tiled_gflops > 0.0;
+        let roof = Products::new(&task.layers, best.rows.max(1), threads);
+        let interleave = (threads == 1).then_some((&roof, tiled));
         let mut timed = Vec::new();
         for (cfg, thesis_ms) in &task.planners {
             let name = format!("{}/{}", task.name, cfg.kind_name());
@@ -461,28 +553,52 @@ pub fn run(opts: &BenchOptions) -> Result<BenchReport, BenchError> {
             }
             let mut cfg = cfg.clone();
             cfg.set_threads(threads);
-            let times = time_planner(&task, &cfg, opts)?;
-            timed.push((cfg, *thesis_ms, times));
+            let t = time_planner(&task, &cfg, opts, interleave)?;
+            timed.push((cfg, *thesis_ms, t));
         }
         measure_roofline(&mut best);
-        let (roof, sgemm_roof) = (best.gflops, best.sgemm_gflops);
+        let (scan_roof, sgemm_roof) = (best.gflops, best.sgemm_gflops);
         roofline.push(best);
-        for (cfg, thesis_ms, times) in timed {
-            let median = quantile(&times, 0.5);
+        for (cfg, thesis_ms, t) in timed {
+            let times = &t.times;
+            let median = quantile(times, 0.5);
             let mean = times.iter().sum::<f64>() / times.len() as f64;
             let flops = flops_per_plan(&cfg, &task.layers);
             let gflops = flops / (median * 1e-3) / 1e9;
+            // Each chunk's rate over the roofline measured around it; the median chunk.
+            let mut fractions: Vec<f64> = t
+                .chunks
+                .iter()
+                .filter(|(_, r)| *r > 0.0)
+                .map(|(ms, r)| flops / (ms * 1e-3) / 1e9 / r)
+                .collect();
+            fractions.sort_by(f64::total_cmp);
+            let mut roofs: Vec<f64> = t.chunks.iter().map(|(_, r)| *r).collect();
+            roofs.sort_by(f64::total_cmp);
+            let (roofline_gflops, roofline_fraction) = if fractions.is_empty() {
+                (
+                    scan_roof,
+                    if scan_roof > 0.0 {
+                        gflops / scan_roof
+                    } else {
+                        0.0
+                    },
+                )
+            } else {
+                (quantile(&roofs, 0.5), quantile(&fractions, 0.5))
+            };
             planners.push(PlannerTiming {
                 task: task.name,
                 planner: cfg.kind_name(),
                 setting: setting(&cfg),
                 median_ms: median,
-                p90_ms: quantile(&times, 0.9),
+                p90_ms: quantile(times, 0.9),
                 mean_ms: mean,
                 plans_per_second: 1e3 / mean,
                 flops_per_plan: flops,
                 gflops,
-                roofline_fraction: if roof > 0.0 { gflops / roof } else { 0.0 },
+                roofline_gflops,
+                roofline_fraction,
                 sgemm_fraction: if sgemm_roof > 0.0 {
                     gflops / sgemm_roof
                 } else {
@@ -521,7 +637,7 @@ pub fn format_table(r: &BenchReport) -> String {
         );
     }
     out += &format!(
-        "{:<9} {:<15} {:<18} {:>9} {:>8} {:>9} {:>10} {:>8} {:>8} {:>8} {:>9}\n",
+        "{:<9} {:<15} {:<18} {:>9} {:>8} {:>9} {:>10} {:>8} {:>8} {:>8} {:>8} {:>9}\n",
         "task",
         "planner",
         "setting",
@@ -530,13 +646,14 @@ pub fn format_table(r: &BenchReport) -> String {
         "plans/s",
         "MFLOP/plan",
         "GFLOP/s",
+        "roof_GF/s",
         "roofline",
         "of_sgemm",
         "thesis_ms"
     );
     for p in &r.planners {
         out += &format!(
-            "{:<9} {:<15} {:<18} {:>9.3} {:>8.3} {:>9.0} {:>10.3} {:>8.1} {:>7.0}% {:>7.0}% {:>9}\n",
+            "{:<9} {:<15} {:<18} {:>9.3} {:>8.3} {:>9.0} {:>10.3} {:>8.1} {:>9.1} {:>7.0}% {:>7.0}% {:>9}\n",
             p.task,
             p.planner,
             p.setting,
@@ -545,6 +662,7 @@ pub fn format_table(r: &BenchReport) -> String {
             p.plans_per_second,
             p.flops_per_plan / 1e6,
             p.gflops,
+            p.roofline_gflops,
             100.0 * p.roofline_fraction,
             100.0 * p.sgemm_fraction,
             p.thesis_ms.map_or("-".to_string(), |t| format!("{t:.1}"))

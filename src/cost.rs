@@ -200,6 +200,9 @@ struct Dense {
     /// The same terms as a list of the state columns read, for [`Dense::stage_rows`]'
     /// rows-in-lanes blocks; None when there are more than [`MAX_LOGS`] log terms.
     cols: Option<Columns>,
+    /// The same terms as padded per-column vectors, for the AVX-512 row-major blocks of
+    /// [`Dense::stage_rows`]; None when [`Dense::cols`] is None.
+    rows: Option<RowPlan>,
 }
 
 /// Log terms the rows-in-lanes blocks take (more fall back to row-by-row).
@@ -276,6 +279,81 @@ impl Columns {
             }
         }
         Some(c)
+    }
+}
+
+/// The columns of [`Columns`] as vectors of [`BLOCK`] columns for the row-major blocks
+/// ([`blocks_rows_avx512`]): each row's state is read in chunks of 16 columns, and for
+/// each pass (a set of entries with at most one per column) `d = x − target` is squared
+/// once and weighted by `wq` into the row's quadratic sum and by `mult[k]` into log term
+/// k's distance; columns no entry of the pass reads are masked off the load (so a
+/// non-finite value there never reaches the cost). The action's weighted squares join the
+/// quadratic sum. Padding lanes hold zeros.
+#[derive(Clone, Debug)]
+struct RowPlan {
+    /// Chunks of 16 columns of a state row and of an action row.
+    x_chunks: usize,
+    u_chunks: usize,
+    passes: Vec<Pass>,
+    /// Action weight per column, padded to `u_chunks · 16`.
+    wu: Vec<f32>,
+    /// Per action chunk, the lanes with a non-zero weight.
+    u_mask: Vec<u16>,
+    logs: usize,
+}
+
+/// One pass of [`RowPlan`]: per state column (padded to `x_chunks · 16`) a target, a
+/// quadratic weight and per log term a multiplicity (`logs × padded`), and per chunk the
+/// lanes the pass reads.
+#[derive(Clone, Debug)]
+struct Pass {
+    target: Vec<f32>,
+    wq: Vec<f32>,
+    mult: Vec<f32>,
+    mask: Vec<u16>,
+}
+
+impl RowPlan {
+    fn build(c: &Columns, s: usize, m: usize, logs: usize) -> RowPlan {
+        let (x_chunks, u_chunks) = (s.div_ceil(BLOCK), m.div_ceil(BLOCK));
+        let (xp, up) = (x_chunks * BLOCK, u_chunks * BLOCK);
+        let mut passes: Vec<Pass> = Vec::new();
+        for (e, (&j, (&t, &w))) in c.col.iter().zip(c.target.iter().zip(&c.wq)).enumerate() {
+            // The first pass that does not read column j yet.
+            let free = passes
+                .iter()
+                .position(|p| p.mask[j / BLOCK] & (1 << (j % BLOCK)) == 0);
+            let p = free.unwrap_or_else(|| {
+                passes.push(Pass {
+                    target: vec![0.0; xp],
+                    wq: vec![0.0; xp],
+                    mult: vec![0.0; logs * xp],
+                    mask: vec![0; x_chunks],
+                });
+                passes.len() - 1
+            });
+            let pass = &mut passes[p];
+            pass.mask[j / BLOCK] |= 1 << (j % BLOCK);
+            pass.target[j] = t;
+            pass.wq[j] = w;
+            for k in 0..logs {
+                pass.mult[k * xp + j] = c.mult[e * logs + k];
+            }
+        }
+        let mut wu = vec![0.0; up];
+        let mut u_mask = vec![0u16; u_chunks];
+        for (&j, &w) in c.ucol.iter().zip(&c.wu) {
+            wu[j] = w;
+            u_mask[j / BLOCK] |= 1 << (j % BLOCK);
+        }
+        RowPlan {
+            x_chunks,
+            u_chunks,
+            passes,
+            wu,
+            u_mask,
+            logs,
+        }
     }
 }
 
@@ -422,8 +500,13 @@ impl Dense {
             wu,
             logs,
             cols: None,
+            rows: None,
         };
         d.cols = Columns::build(&d);
+        d.rows = d
+            .cols
+            .as_ref()
+            .map(|c| RowPlan::build(c, state_dim, action_dim, d.logs.len()));
         Some(d)
     }
 
@@ -482,13 +565,23 @@ impl Dense {
         }
     }
 
-    /// `out[i] = c(x_i, u_i)` for the rows (xs n × s, us n × m): blocks of [`BLOCK`] rows
-    /// with the rows in vector lanes (each column the cost reads gathered from the block's
-    /// rows, its squared distance shared by the quadratic and the log terms, the
-    /// logarithms of the block at once), with AVX-512 or AVX2 gathers when the CPU has
-    /// them; the rows after the last full block one by one.
+    /// `out[i] = c(x_i, u_i)` for the rows (xs n × s, us n × m). With AVX-512, every row
+    /// through [`blocks_rows_avx512`] (contiguous loads per row, the sums reduced across
+    /// a block's rows at once). Otherwise blocks of [`BLOCK`] rows with the rows in vector
+    /// lanes (each column the cost reads gathered from the block's rows, its squared
+    /// distance shared by the quadratic and the log terms, the logarithms of the block at
+    /// once), with AVX2 gathers when the CPU has them, and the rows after the last full
+    /// block one by one.
     fn stage_rows(&self, xs: &[f32], us: &[f32], s: usize, m: usize, out: &mut [f32]) {
         let n = out.len();
+        #[cfg(target_arch = "x86_64")]
+        if let Some(rp) = &self.rows {
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                // SAFETY: the CPU has the feature the function is compiled for.
+                unsafe { blocks_rows_avx512(self, rp, xs, us, s, m, out) };
+                return;
+            }
+        }
         let full = match &self.cols {
             Some(_) if s > 0 && s <= GATHER_MAX && m <= GATHER_MAX => n - n % BLOCK,
             _ => 0,
@@ -499,12 +592,8 @@ impl Dense {
             #[cfg(target_arch = "x86_64")]
             {
                 use std::arch::is_x86_feature_detected as has;
-                if has!("avx512f") {
-                    // SAFETY: the CPU has the feature the function is compiled for.
-                    unsafe { blocks_avx512(self, c, xs_b, us_b, s, m, out_b) };
-                    done = true;
-                } else if has!("avx2") && has!("fma") {
-                    // SAFETY: as above.
+                if has!("avx2") && has!("fma") {
+                    // SAFETY: the CPU has the features the function is compiled for.
                     unsafe { blocks_avx2(self, c, xs_b, us_b, s, m, out_b) };
                     done = true;
                 }
@@ -570,8 +659,8 @@ impl Dense {
         self.finish(quad, &dist[..nl], xs, us, s, m, out);
     }
 
-    /// The end of a block: `out[l] = quad[l] + Σ_k w_k · ln(dist[k][l] + α_k)`, the
-    /// block redone row by row when a logarithm's argument is not positive and finite.
+    /// The end of a block: `out[l] = quad[l] + Σ_k w_k · ln(dist[k][l] + α_k)`, a row
+    /// redone alone when one of its logarithms' arguments is not positive and finite.
     #[allow(clippy::too_many_arguments)]
     #[inline(always)]
     fn finish(
@@ -584,19 +673,20 @@ impl Dense {
         m: usize,
         out: &mut [f32],
     ) {
-        let mut valid = true;
+        // Per lane: whether every logarithm's argument is one the polynomial takes.
+        let mut valid = [true; BLOCK];
         for (dk, &(_, _, w, alpha)) in dist.iter().zip(&self.logs) {
             for l in 0..BLOCK {
                 let a = dk[l] + alpha;
-                valid &= ln_poly_valid(a);
+                valid[l] &= ln_poly_valid(a);
                 quad[l] += w * ln_poly(a);
             }
         }
         out.copy_from_slice(&quad[..out.len()]);
-        if !valid {
-            // Rare (a non-finite state): redo the block row by row with the standard
-            // logarithm where the polynomial does not apply.
-            for (l, o) in out.iter_mut().enumerate() {
+        for (l, o) in out.iter_mut().enumerate() {
+            if !valid[l] {
+                // Rare (a non-finite state): this row again, with the standard logarithm
+                // where the polynomial does not apply. The block's other rows keep theirs.
                 *o = self.stage(&xs[l * s..(l + 1) * s], &us[l * m..(l + 1) * m]);
             }
         }
@@ -643,15 +733,21 @@ fn blocks_portable(
     }
 }
 
-/// The blocks of [`Dense::stage_rows`] with AVX-512 gathers (16 lanes).
+/// Every row of [`Dense::stage_rows`] with AVX-512, row-major: in blocks of [`BLOCK`]
+/// rows (the last one short), each row's state and action are loaded a chunk of 16
+/// columns at a time (the columns a pass does not read masked off), their weighted
+/// squares summed into one vector per row for the quadratic part and one per log term,
+/// and the block's vectors reduced across lanes together ([`lane_sums16`]), so that lane l
+/// holds row l's sums. No gathers: a row is two contiguous loads at the insertion task's
+/// 32 states. A row's result depends only on that row.
 ///
 /// # Safety
 /// The CPU must have AVX-512F.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn blocks_avx512(
+unsafe fn blocks_rows_avx512(
     d: &Dense,
-    c: &Columns,
+    rp: &RowPlan,
     xs: &[f32],
     us: &[f32],
     s: usize,
@@ -659,43 +755,198 @@ unsafe fn blocks_avx512(
     out: &mut [f32],
 ) {
     use std::arch::x86_64::*;
-    let nl = d.logs.len().min(MAX_LOGS);
-    let lanes = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
-    let ox = _mm512_mullo_epi32(lanes, _mm512_set1_epi32(s as i32));
-    let ou = _mm512_mullo_epi32(lanes, _mm512_set1_epi32(m as i32));
-    let x_ok = c.col.iter().all(|&j| j < s);
-    let u_ok = c.ucol.iter().all(|&j| j < m);
-    for (b, o) in out.chunks_exact_mut(BLOCK).enumerate() {
-        let xb = &xs[b * BLOCK * s..(b + 1) * BLOCK * s];
-        let ub = &us[b * BLOCK * m..(b + 1) * BLOCK * m];
-        if !(x_ok && u_ok && xb.len() == BLOCK * s && ub.len() == BLOCK * m) {
-            blocks_portable(d, c, xb, ub, s, m, o);
-            continue;
+    let n = out
+        .len()
+        .min(xs.len() / s.max(1))
+        .min(us.len().checked_div(m).unwrap_or(usize::MAX));
+    let nl = rp.logs.min(MAX_LOGS);
+    let xp = rp.x_chunks * BLOCK;
+    // Lanes of chunk c that lie inside a row of `width` columns.
+    let inside = |c: usize, width: usize| -> u16 {
+        let left = width.saturating_sub(c * BLOCK).min(BLOCK);
+        ((1u32 << left) - 1) as u16
+    };
+    if rp.passes.len() == 1 && rp.u_chunks == 1 {
+        let p = &rp.passes[0];
+        match (rp.x_chunks, nl) {
+            (1, 0) => return rows_one_pass::<1, 0>(d, p, rp, xs, us, s, m, n, out),
+            (1, 1) => return rows_one_pass::<1, 1>(d, p, rp, xs, us, s, m, n, out),
+            (2, 0) => return rows_one_pass::<2, 0>(d, p, rp, xs, us, s, m, n, out),
+            (2, 1) => return rows_one_pass::<2, 1>(d, p, rp, xs, us, s, m, n, out),
+            _ => {}
         }
-        let mut quad = _mm512_setzero_ps();
-        let mut dist = [_mm512_setzero_ps(); MAX_LOGS];
-        for (e, (&j, (&t, &w))) in c.col.iter().zip(c.target.iter().zip(&c.wq)).enumerate() {
-            // SAFETY: lane l reads xb[l · s + j], j < s (checked above), xb BLOCK × s.
-            let v = unsafe { _mm512_i32gather_ps::<4>(ox, xb.as_ptr().add(j)) };
-            let dv = _mm512_sub_ps(v, _mm512_set1_ps(t));
-            let d2 = _mm512_mul_ps(dv, dv);
-            quad = _mm512_fmadd_ps(_mm512_set1_ps(w), d2, quad);
-            for (dk, &mu) in dist[..nl].iter_mut().zip(&c.mult[e * nl..(e + 1) * nl]) {
-                *dk = _mm512_fmadd_ps(_mm512_set1_ps(mu), d2, *dk);
+    }
+    for b0 in (0..n).step_by(BLOCK) {
+        let rows = (n - b0).min(BLOCK);
+        let mut quad = [_mm512_setzero_ps(); BLOCK];
+        let mut dist = [[_mm512_setzero_ps(); BLOCK]; MAX_LOGS];
+        for r in 0..rows {
+            let x = xs.as_ptr().add((b0 + r) * s);
+            let u = us.as_ptr().add((b0 + r) * m);
+            let mut q = _mm512_setzero_ps();
+            let mut dk = [_mm512_setzero_ps(); MAX_LOGS];
+            for c in 0..rp.x_chunks {
+                let lanes = inside(c, s);
+                for p in &rp.passes {
+                    // SAFETY: masked-off lanes are not read; the others are columns < s of
+                    // row b0 + r < n, inside xs; the pass vectors are x_chunks · 16 long.
+                    let v = _mm512_maskz_loadu_ps(p.mask[c] & lanes, x.add(c * BLOCK));
+                    let t = _mm512_loadu_ps(p.target.as_ptr().add(c * BLOCK));
+                    let dv = _mm512_sub_ps(v, t);
+                    let sq = _mm512_maskz_mul_ps(p.mask[c] & lanes, dv, dv);
+                    q = _mm512_fmadd_ps(_mm512_loadu_ps(p.wq.as_ptr().add(c * BLOCK)), sq, q);
+                    for (k, acc) in dk[..nl].iter_mut().enumerate() {
+                        let mu = _mm512_loadu_ps(p.mult.as_ptr().add(k * xp + c * BLOCK));
+                        *acc = _mm512_fmadd_ps(mu, sq, *acc);
+                    }
+                }
+            }
+            for c in 0..rp.u_chunks {
+                // SAFETY: as above, for the action row of m columns.
+                let v = _mm512_maskz_loadu_ps(rp.u_mask[c] & inside(c, m), u.add(c * BLOCK));
+                let w = _mm512_loadu_ps(rp.wu.as_ptr().add(c * BLOCK));
+                q = _mm512_fmadd_ps(_mm512_mul_ps(w, v), v, q);
+            }
+            quad[r] = q;
+            for (k, acc) in dk[..nl].iter().enumerate() {
+                dist[k][r] = *acc;
             }
         }
-        for (&j, &w) in c.ucol.iter().zip(&c.wu) {
-            // SAFETY: lane l reads ub[l · m + j], j < m (checked above), ub BLOCK × m.
-            let v = unsafe { _mm512_i32gather_ps::<4>(ou, ub.as_ptr().add(j)) };
-            quad = _mm512_fmadd_ps(_mm512_mul_ps(_mm512_set1_ps(w), v), v, quad);
-        }
+        let q = std::mem::transmute::<__m512, [f32; BLOCK]>(lane_sums16(&quad));
         let mut dl = [[0f32; BLOCK]; MAX_LOGS];
         for (a, v) in dl[..nl].iter_mut().zip(&dist[..nl]) {
-            *a = std::mem::transmute::<__m512, [f32; BLOCK]>(*v);
+            *a = std::mem::transmute::<__m512, [f32; BLOCK]>(lane_sums16(v));
         }
-        let q = std::mem::transmute::<__m512, [f32; BLOCK]>(quad);
-        d.finish(q, &dl[..nl], xb, ub, s, m, o);
+        d.finish(
+            q,
+            &dl[..nl],
+            &xs[b0 * s..(b0 + rows) * s],
+            &us[b0 * m..(b0 + rows) * m],
+            s,
+            m,
+            &mut out[b0..b0 + rows],
+        );
     }
+}
+
+/// [`blocks_rows_avx512`] for its common shape: one pass, `XC` chunks of state columns,
+/// `NL` log terms and one chunk of action columns, with the pass' vectors held in
+/// registers across the rows (the same arithmetic in the same order as the general
+/// loop).
+///
+/// # Safety
+/// The CPU must have AVX-512F; `n` rows of `xs` (stride s) and `us` (stride m) exist.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+// Indexing by chunk and log term keeps the parallel fixed-size arrays in registers.
+#[allow(clippy::too_many_arguments, clippy::needless_range_loop)]
+unsafe fn rows_one_pass<const XC: usize, const NL: usize>(
+    d: &Dense,
+    p: &Pass,
+    rp: &RowPlan,
+    xs: &[f32],
+    us: &[f32],
+    s: usize,
+    m: usize,
+    n: usize,
+    out: &mut [f32],
+) {
+    use std::arch::x86_64::*;
+    let xp = XC * BLOCK;
+    let inside = |c: usize, width: usize| -> u16 {
+        let left = width.saturating_sub(c * BLOCK).min(BLOCK);
+        ((1u32 << left) - 1) as u16
+    };
+    let mut mask = [0u16; XC];
+    let (mut t, mut wq) = ([_mm512_setzero_ps(); XC], [_mm512_setzero_ps(); XC]);
+    let mut mu = [[_mm512_setzero_ps(); XC]; NL];
+    for c in 0..XC {
+        mask[c] = p.mask[c] & inside(c, s);
+        t[c] = _mm512_loadu_ps(p.target.as_ptr().add(c * BLOCK));
+        wq[c] = _mm512_loadu_ps(p.wq.as_ptr().add(c * BLOCK));
+        for k in 0..NL {
+            mu[k][c] = _mm512_loadu_ps(p.mult.as_ptr().add(k * xp + c * BLOCK));
+        }
+    }
+    let umask = rp.u_mask[0] & inside(0, m);
+    let wu = _mm512_loadu_ps(rp.wu.as_ptr());
+    for b0 in (0..n).step_by(BLOCK) {
+        let rows = (n - b0).min(BLOCK);
+        let mut quad = [_mm512_setzero_ps(); BLOCK];
+        let mut dist = [[_mm512_setzero_ps(); BLOCK]; NL];
+        for r in 0..rows {
+            let x = xs.as_ptr().add((b0 + r) * s);
+            let mut q = _mm512_setzero_ps();
+            let mut dk = [_mm512_setzero_ps(); NL];
+            for c in 0..XC {
+                // SAFETY: masked-off lanes are not read; the others are columns < s of
+                // row b0 + r < n.
+                let v = _mm512_maskz_loadu_ps(mask[c], x.add(c * BLOCK));
+                let dv = _mm512_sub_ps(v, t[c]);
+                let sq = _mm512_maskz_mul_ps(mask[c], dv, dv);
+                q = _mm512_fmadd_ps(wq[c], sq, q);
+                for k in 0..NL {
+                    dk[k] = _mm512_fmadd_ps(mu[k][c], sq, dk[k]);
+                }
+            }
+            // SAFETY: as above, for the action row of m ≤ 16 columns.
+            let v = _mm512_maskz_loadu_ps(umask, us.as_ptr().add((b0 + r) * m));
+            q = _mm512_fmadd_ps(_mm512_mul_ps(wu, v), v, q);
+            quad[r] = q;
+            for k in 0..NL {
+                dist[k][r] = dk[k];
+            }
+        }
+        let q = std::mem::transmute::<__m512, [f32; BLOCK]>(lane_sums16(&quad));
+        let mut dl = [[0f32; BLOCK]; NL];
+        for k in 0..NL {
+            dl[k] = std::mem::transmute::<__m512, [f32; BLOCK]>(lane_sums16(&dist[k]));
+        }
+        d.finish(
+            q,
+            &dl,
+            &xs[b0 * s..(b0 + rows) * s],
+            &us[b0 * m..(b0 + rows) * m],
+            s,
+            m,
+            &mut out[b0..b0 + rows],
+        );
+    }
+}
+
+/// Lane l of the result is the sum of the 16 lanes of `v[l]` (a transposing reduction:
+/// four levels of shuffles and adds, 45 instructions for 16 sums). Each sum's order of
+/// additions is fixed, whatever the other vectors hold.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn lane_sums16(v: &[std::arch::x86_64::__m512; BLOCK]) -> std::arch::x86_64::__m512 {
+    use std::arch::x86_64::*;
+    // Pairs of rows (a, b): per 128-bit chunk [a0 + a2, b0 + b2, a1 + a3, b1 + b3].
+    let mut s = [_mm512_setzero_ps(); 8];
+    for (i, s) in s.iter_mut().enumerate() {
+        let (a, b) = (v[2 * i], v[2 * i + 1]);
+        *s = _mm512_add_ps(_mm512_unpacklo_ps(a, b), _mm512_unpackhi_ps(a, b));
+    }
+    // Quads of rows: per chunk [a, b, c, d], each that row's sum over the chunk.
+    let mut t = [_mm512_setzero_ps(); 4];
+    for (i, t) in t.iter_mut().enumerate() {
+        let (a, b) = (s[2 * i], s[2 * i + 1]);
+        *t = _mm512_add_ps(
+            _mm512_shuffle_ps::<0x44>(a, b),
+            _mm512_shuffle_ps::<0xEE>(a, b),
+        );
+    }
+    // Eight rows: chunks [rows 0-3 over chunks 0+1, over 2+3, rows 4-7 over 0+1, 2+3].
+    let halves = |a: __m512, b: __m512| {
+        _mm512_add_ps(
+            _mm512_shuffle_f32x4::<0x88>(a, b),
+            _mm512_shuffle_f32x4::<0xDD>(a, b),
+        )
+    };
+    let (w0, w1) = (halves(t[0], t[1]), halves(t[2], t[3]));
+    // Sixteen rows: chunk i holds rows 4i..4i + 4.
+    halves(w0, w1)
 }
 
 /// The blocks of [`Dense::stage_rows`] with AVX2 gathers (two of 8 lanes per column).
@@ -1014,16 +1265,64 @@ mod tests {
                 check(&got, "avx2");
             }
             if has!("avx512f") {
-                got.fill(0.0);
-                // SAFETY: the CPU has the feature.
-                unsafe { blocks_avx512(d, c, &xs, &us, s, m, &mut got) };
-                check(&got, "avx512");
+                let rp = d.rows.as_ref().expect("row plan");
+                // Full blocks and a short last one; a row alone gives the same bits.
+                for rows in [n, 37] {
+                    got.fill(0.0);
+                    // SAFETY: the CPU has the feature.
+                    unsafe {
+                        blocks_rows_avx512(d, rp, &xs, &us, s, m, &mut got[..rows]);
+                    }
+                    check(&got[..rows], "avx512");
+                    for r in [0, 17, rows - 1] {
+                        let mut one = [0f32];
+                        let (x, u) = (&xs[r * s..(r + 1) * s], &us[r * m..(r + 1) * m]);
+                        // SAFETY: as above.
+                        unsafe { blocks_rows_avx512(d, rp, x, u, s, m, &mut one) };
+                        assert!(
+                            one[0].to_bits() == got[r].to_bits()
+                                || (one[0].is_nan() && got[r].is_nan()),
+                            "row {r}: alone {} in the block {}",
+                            one[0],
+                            got[r]
+                        );
+                    }
+                }
             }
         }
     }
 
+    /// The lane sums of 16 vectors are each vector's sum.
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn lane_sums16_sums_each_vector() {
+        use std::arch::x86_64::*;
+        if !std::arch::is_x86_feature_detected!("avx512f") {
+            return;
+        }
+        let vals: Vec<[f32; BLOCK]> = (0..BLOCK)
+            .map(|r| {
+                std::array::from_fn(|l| ((r * 31 + l * 7) % 23) as f32 - 11.0 + r as f32 * 0.25)
+            })
+            .collect();
+        // SAFETY: the CPU has the feature; the arrays are 16 floats.
+        let got: [f32; BLOCK] = unsafe {
+            let v: [__m512; BLOCK] = std::array::from_fn(|r| _mm512_loadu_ps(vals[r].as_ptr()));
+            std::mem::transmute::<__m512, [f32; BLOCK]>(lane_sums16(&v))
+        };
+        for (r, row) in vals.iter().enumerate() {
+            let want: f32 = row.iter().sum();
+            assert!(
+                (got[r] - want).abs() < 1e-4,
+                "row {r}: {} vs {want}",
+                got[r]
+            );
+        }
+    }
+
     /// A/B timing of the insertion cost over one shooting plan's rows (K·H = 20000),
-    /// row-by-row against rows-in-lanes, interleaved. `cargo test --release --lib
+    /// row-by-row against the batch path (row-major blocks with AVX-512, rows in lanes
+    /// elsewhere), interleaved. `cargo test --release --lib
     /// cost_ab -- --ignored --nocapture`.
     #[test]
     #[ignore]
@@ -1049,7 +1348,7 @@ mod tests {
         a.sort_by(f64::total_cmp);
         b.sort_by(f64::total_cmp);
         println!(
-            "row-by-row median {:.3} ms, rows-in-lanes median {:.3} ms",
+            "row-by-row median {:.3} ms, batch median {:.3} ms",
             a[20], b[20]
         );
     }
