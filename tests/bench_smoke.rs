@@ -1,5 +1,6 @@
 //! `mbmpc bench`: the report has every planner of both tasks with finite, positive
-//! timings and the FLOP counts the shapes imply; `--json` prints one JSON object.
+//! timings and the FLOP counts the shapes imply, roofline fractions against the scan (two
+//! threads) or the interleaved rounds (one thread); `--json` prints one JSON object.
 
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
@@ -24,7 +25,30 @@ fn report_covers_every_planner_with_exact_flops() {
     for p in &r.planners {
         assert!(p.median_ms > 0.0 && p.p90_ms >= p.median_ms, "{p:?}");
         assert!(p.gflops.is_finite() && p.roofline_fraction > 0.0, "{p:?}");
+        // Two threads: the fraction is against the task's scan.
+        let scan = r.roofline.iter().find(|x| x.task == p.task).expect("task");
+        assert_eq!(p.roofline_gflops, scan.gflops, "{p:?}");
     }
+    // One thread: against product rounds interleaved with the plans.
+    let one = run(&BenchOptions {
+        threads: 1,
+        plans: 4,
+        warmup: 1,
+        only: Some("insertion/random".into()),
+    })
+    .expect("bench");
+    assert_eq!(one.planners.len(), 1);
+    let p = &one.planners[0];
+    assert!(
+        p.roofline_gflops.is_finite() && p.roofline_gflops > 0.0 && p.roofline_fraction > 0.0,
+        "{p:?}"
+    );
+    let implied = p.gflops / p.roofline_gflops;
+    assert!(
+        p.roofline_fraction > 0.2 * implied && p.roofline_fraction < 5.0 * implied,
+        "fraction {} far from rate / roofline {implied}",
+        p.roofline_fraction
+    );
     let flops = |task: &str, planner: &str| {
         r.planners
             .iter()
