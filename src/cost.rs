@@ -575,7 +575,7 @@ impl Dense {
     fn stage_rows(&self, xs: &[f32], us: &[f32], s: usize, m: usize, out: &mut [f32]) {
         let n = out.len();
         #[cfg(target_arch = "x86_64")]
-        if let Some(rp) = &self.rows {
+        if let Some(rp) = self.rows.as_ref().filter(|_| s > 0) {
             if std::arch::is_x86_feature_detected!("avx512f") {
                 // SAFETY: the CPU has the feature the function is compiled for.
                 unsafe { blocks_rows_avx512(self, rp, xs, us, s, m, out) };
