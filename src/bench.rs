@@ -14,6 +14,8 @@
 //! fastest product between chunks, and each chunk's rate is divided by the rounds around
 //! it (this VM's speed drifts by up to 2× within seconds, so a roofline measured at
 //! another moment made the fraction swing between 49 % and 80 % for the same binary).
+//! With more threads, each planner's chunks alternate with chunks of the same planner on
+//! one thread, and the speed-up is the median over those pairs (`speedup_vs_one_thread`).
 
 use std::time::Instant;
 
@@ -122,6 +124,10 @@ pub struct PlannerTiming {
     pub roofline_fraction: f64,
     /// `gflops` as a fraction of `sgemm`'s rate on the same shapes.
     pub sgemm_fraction: f64,
+    /// With more than one thread: the same planner on one thread, timed in chunks that
+    /// alternate with this one's, its median ms over this one's (the median over the
+    /// chunk pairs): the speed-up at the same moments. None with one thread.
+    pub speedup_vs_one_thread: Option<f64>,
     /// The thesis' ms per control step for this planner, where it gives one.
     pub thesis_ms: Option<f64>,
 }
@@ -449,6 +455,9 @@ struct Timed {
     /// Per chunk: the chunk's median ms per plan and the mean of the two roofline rounds
     /// around it (GFLOP/s).
     chunks: Vec<(f64, f64)>,
+    /// With a baseline: the median over chunks of the baseline's median ms over the
+    /// chunk's.
+    speedup: Option<f64>,
 }
 
 /// Times one planner: `warmup` plans, then `plans` timed ones from the same state, in
@@ -460,22 +469,28 @@ fn time_planner(
     cfg: &PlannerConfig,
     opts: &BenchOptions,
     roof: Option<(&Products, bool)>,
+    baseline: Option<&PlannerConfig>,
 ) -> Result<Timed, BenchError> {
-    let mut p = planner::build(cfg, &task.lo, &task.hi, 7)?;
-    p.reset();
-    for _ in 0..opts.warmup {
-        std::hint::black_box(p.plan(&task.model, &task.cost, &task.x0)?);
-    }
+    let build = |cfg: &PlannerConfig| -> Result<Box<dyn planner::Planner>, BenchError> {
+        let mut p = planner::build(cfg, &task.lo, &task.hi, 7)?;
+        p.reset();
+        for _ in 0..opts.warmup {
+            std::hint::black_box(p.plan(&task.model, &task.cost, &task.x0)?);
+        }
+        Ok(p)
+    };
+    let mut p = build(cfg)?;
+    let mut base = baseline.map(build).transpose()?;
     let mut times = Vec::with_capacity(opts.plans);
     let mut chunks = Vec::with_capacity(CHUNKS);
+    let mut speedups = Vec::with_capacity(CHUNKS);
     let per_chunk = opts.plans.div_ceil(CHUNKS).max(1);
-    // Each round follows the plans at once, on a core as busy (as warm, as clocked) as
-    // theirs: a pause before it lets a VM's idle vCPU lose its place and slows the round.
     // Each round follows the plans at once, on a core as busy (as warm, as clocked) as
     // theirs: a pause before it lets a VM's idle vCPU lose its place and slows the round.
     let round = || roof.map_or(0.0, |(p, tiled)| p.round(tiled));
     let mut before = round();
     let mut chunk = Vec::with_capacity(per_chunk);
+    let mut base_chunk = Vec::with_capacity(per_chunk);
     while times.len() < opts.plans {
         chunk.clear();
         while chunk.len() < per_chunk && times.len() + chunk.len() < opts.plans {
@@ -487,11 +502,29 @@ fn time_planner(
         let after = round();
         times.extend_from_slice(&chunk);
         chunk.sort_by(f64::total_cmp);
-        chunks.push((quantile(&chunk, 0.5), 0.5 * (before + after)));
+        let ms = quantile(&chunk, 0.5);
+        chunks.push((ms, 0.5 * (before + after)));
         before = after;
+        if let Some(base) = base.as_mut() {
+            // As many one-thread plans right after, for the speed-up at this moment.
+            base_chunk.clear();
+            for _ in 0..chunk.len() {
+                let t = Instant::now();
+                let plan = base.plan(&task.model, &task.cost, &task.x0)?;
+                base_chunk.push(t.elapsed().as_secs_f64() * 1e3);
+                std::hint::black_box(plan);
+            }
+            base_chunk.sort_by(f64::total_cmp);
+            speedups.push(quantile(&base_chunk, 0.5) / ms);
+        }
     }
     times.sort_by(f64::total_cmp);
-    Ok(Timed { times, chunks })
+    speedups.sort_by(f64::total_cmp);
+    Ok(Timed {
+        times,
+        chunks,
+        speedup: (!speedups.is_empty()).then(|| quantile(&speedups, 0.5)),
+    })
 }
 
 /// Runs the benchmark.
@@ -551,9 +584,12 @@ pub fn run(opts: &BenchOptions) -> Result<BenchReport, BenchError> {
             {
                 continue;
             }
+            let mut one = cfg.clone();
+            one.set_threads(1);
             let mut cfg = cfg.clone();
             cfg.set_threads(threads);
-            let t = time_planner(&task, &cfg, opts, interleave)?;
+            let baseline = (threads > 1).then_some(&one);
+            let t = time_planner(&task, &cfg, opts, interleave, baseline)?;
             timed.push((cfg, *thesis_ms, t));
         }
         measure_roofline(&mut best);
@@ -599,6 +635,7 @@ pub fn run(opts: &BenchOptions) -> Result<BenchReport, BenchError> {
                 gflops,
                 roofline_gflops,
                 roofline_fraction,
+                speedup_vs_one_thread: t.speedup,
                 sgemm_fraction: if sgemm_roof > 0.0 {
                     gflops / sgemm_roof
                 } else {
@@ -637,7 +674,7 @@ pub fn format_table(r: &BenchReport) -> String {
         );
     }
     out += &format!(
-        "{:<9} {:<15} {:<18} {:>9} {:>8} {:>9} {:>10} {:>8} {:>8} {:>8} {:>8} {:>9}\n",
+        "{:<9} {:<15} {:<18} {:>9} {:>8} {:>9} {:>10} {:>8} {:>8} {:>8} {:>8} {:>9} {:>9}\n",
         "task",
         "planner",
         "setting",
@@ -649,11 +686,12 @@ pub fn format_table(r: &BenchReport) -> String {
         "roof_GF/s",
         "roofline",
         "of_sgemm",
-        "thesis_ms"
+        "thesis_ms",
+        "vs_1thr"
     );
     for p in &r.planners {
         out += &format!(
-            "{:<9} {:<15} {:<18} {:>9.3} {:>8.3} {:>9.0} {:>10.3} {:>8.1} {:>9.1} {:>7.0}% {:>7.0}% {:>9}\n",
+            "{:<9} {:<15} {:<18} {:>9.3} {:>8.3} {:>9.0} {:>10.3} {:>8.1} {:>9.1} {:>7.0}% {:>7.0}% {:>9} {:>9}\n",
             p.task,
             p.planner,
             p.setting,
@@ -665,7 +703,9 @@ pub fn format_table(r: &BenchReport) -> String {
             p.roofline_gflops,
             100.0 * p.roofline_fraction,
             100.0 * p.sgemm_fraction,
-            p.thesis_ms.map_or("-".to_string(), |t| format!("{t:.1}"))
+            p.thesis_ms.map_or("-".to_string(), |t| format!("{t:.1}")),
+            p.speedup_vs_one_thread
+                .map_or("-".to_string(), |x| format!("{x:.2}x"))
         );
     }
     out

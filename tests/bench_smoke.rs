@@ -28,6 +28,9 @@ fn report_covers_every_planner_with_exact_flops() {
         // Two threads: the fraction is against the task's scan.
         let scan = r.roofline.iter().find(|x| x.task == p.task).expect("task");
         assert_eq!(p.roofline_gflops, scan.gflops, "{p:?}");
+        // And a speed-up over the same planner on one thread, timed alongside.
+        let x = p.speedup_vs_one_thread.expect("speed-up with two threads");
+        assert!(x.is_finite() && x > 0.0, "{p:?}");
     }
     // One thread: against product rounds interleaved with the plans.
     let one = run(&BenchOptions {
@@ -39,6 +42,7 @@ fn report_covers_every_planner_with_exact_flops() {
     .expect("bench");
     assert_eq!(one.planners.len(), 1);
     let p = &one.planners[0];
+    assert_eq!(p.speedup_vs_one_thread, None, "{p:?}");
     assert!(
         p.roofline_gflops.is_finite() && p.roofline_gflops > 0.0 && p.roofline_fraction > 0.0,
         "{p:?}"
