@@ -201,7 +201,8 @@ struct Dense {
     /// rows-in-lanes blocks; None when there are more than [`MAX_LOGS`] log terms.
     cols: Option<Columns>,
     /// The same terms as padded per-column vectors, for the AVX-512 row-major blocks of
-    /// [`Dense::stage_rows`]; None when [`Dense::cols`] is None.
+    /// [`Dense::stage_rows`]; None when [`Dense::cols`] is None or the shape is not one
+    /// they take (see [`RowPlan`]).
     rows: Option<RowPlan>,
 }
 
@@ -282,78 +283,62 @@ impl Columns {
     }
 }
 
-/// The columns of [`Columns`] as vectors of [`BLOCK`] columns for the row-major blocks
-/// ([`blocks_rows_avx512`]): each row's state is read in chunks of 16 columns, and for
-/// each pass (a set of entries with at most one per column) `d = x − target` is squared
-/// once and weighted by `wq` into the row's quadratic sum and by `mult[k]` into log term
-/// k's distance; columns no entry of the pass reads are masked off the load (so a
-/// non-finite value there never reaches the cost). The action's weighted squares join the
-/// quadratic sum. Padding lanes hold zeros.
+/// The columns of [`Columns`] as padded vectors for the row-major AVX-512 blocks
+/// ([`blocks_rows_avx512`]), for the shapes they take: at most 32 state columns (two
+/// chunks of [`BLOCK`]), at most 16 action columns, at most one log term, and every
+/// state column read with one target (so each row's `d = x − target` is squared once and
+/// weighted by `wq` into the quadratic sum and by `mult` into the log term's distance).
+/// Columns no term reads are masked off the load, so a non-finite value there never
+/// reaches the cost. Padding lanes hold zeros.
 #[derive(Clone, Debug)]
 struct RowPlan {
-    /// Chunks of 16 columns of a state row and of an action row.
+    /// Chunks of 16 state columns: 1 or 2.
     x_chunks: usize,
-    u_chunks: usize,
-    passes: Vec<Pass>,
-    /// Action weight per column, padded to `u_chunks · 16`.
-    wu: Vec<f32>,
-    /// Per action chunk, the lanes with a non-zero weight.
-    u_mask: Vec<u16>,
+    /// Log terms: 0 or 1.
     logs: usize,
-}
-
-/// One pass of [`RowPlan`]: per state column (padded to `x_chunks · 16`) a target, a
-/// quadratic weight and per log term a multiplicity (`logs × padded`), and per chunk the
-/// lanes the pass reads.
-#[derive(Clone, Debug)]
-struct Pass {
-    target: Vec<f32>,
-    wq: Vec<f32>,
-    mult: Vec<f32>,
-    mask: Vec<u16>,
+    target: [f32; 2 * BLOCK],
+    wq: [f32; 2 * BLOCK],
+    mult: [f32; 2 * BLOCK],
+    /// Per chunk, the lanes read (columns below s that a term reads).
+    mask: [u16; 2],
+    wu: [f32; BLOCK],
+    /// The action lanes with a non-zero weight.
+    u_mask: u16,
 }
 
 impl RowPlan {
-    fn build(c: &Columns, s: usize, m: usize, logs: usize) -> RowPlan {
-        let (x_chunks, u_chunks) = (s.div_ceil(BLOCK), m.div_ceil(BLOCK));
-        let (xp, up) = (x_chunks * BLOCK, u_chunks * BLOCK);
-        let mut passes: Vec<Pass> = Vec::new();
+    /// None when the shape is not one the row-major blocks take.
+    fn build(c: &Columns, s: usize, m: usize, logs: usize) -> Option<RowPlan> {
+        if s == 0 || s > 2 * BLOCK || m > BLOCK || logs > 1 {
+            return None;
+        }
+        let mut rp = RowPlan {
+            x_chunks: s.div_ceil(BLOCK),
+            logs,
+            target: [0.0; 2 * BLOCK],
+            wq: [0.0; 2 * BLOCK],
+            mult: [0.0; 2 * BLOCK],
+            mask: [0; 2],
+            wu: [0.0; BLOCK],
+            u_mask: 0,
+        };
         for (e, (&j, (&t, &w))) in c.col.iter().zip(c.target.iter().zip(&c.wq)).enumerate() {
-            // The first pass that does not read column j yet.
-            let free = passes
-                .iter()
-                .position(|p| p.mask[j / BLOCK] & (1 << (j % BLOCK)) == 0);
-            let p = free.unwrap_or_else(|| {
-                passes.push(Pass {
-                    target: vec![0.0; xp],
-                    wq: vec![0.0; xp],
-                    mult: vec![0.0; logs * xp],
-                    mask: vec![0; x_chunks],
-                });
-                passes.len() - 1
-            });
-            let pass = &mut passes[p];
-            pass.mask[j / BLOCK] |= 1 << (j % BLOCK);
-            pass.target[j] = t;
-            pass.wq[j] = w;
-            for k in 0..logs {
-                pass.mult[k * xp + j] = c.mult[e * logs + k];
+            let bit = 1 << (j % BLOCK);
+            if rp.mask[j / BLOCK] & bit != 0 {
+                return None; // a column read with two targets
+            }
+            rp.mask[j / BLOCK] |= bit;
+            rp.target[j] = t;
+            rp.wq[j] = w;
+            if logs == 1 {
+                rp.mult[j] = c.mult[e];
             }
         }
-        let mut wu = vec![0.0; up];
-        let mut u_mask = vec![0u16; u_chunks];
         for (&j, &w) in c.ucol.iter().zip(&c.wu) {
-            wu[j] = w;
-            u_mask[j / BLOCK] |= 1 << (j % BLOCK);
+            rp.wu[j] = w;
+            rp.u_mask |= 1 << j;
         }
-        RowPlan {
-            x_chunks,
-            u_chunks,
-            passes,
-            wu,
-            u_mask,
-            logs,
-        }
+        Some(rp)
     }
 }
 
@@ -506,7 +491,7 @@ impl Dense {
         d.rows = d
             .cols
             .as_ref()
-            .map(|c| RowPlan::build(c, state_dim, action_dim, d.logs.len()));
+            .and_then(|c| RowPlan::build(c, state_dim, action_dim, d.logs.len()));
         Some(d)
     }
 
@@ -575,7 +560,7 @@ impl Dense {
     fn stage_rows(&self, xs: &[f32], us: &[f32], s: usize, m: usize, out: &mut [f32]) {
         let n = out.len();
         #[cfg(target_arch = "x86_64")]
-        if let Some(rp) = self.rows.as_ref().filter(|_| s > 0) {
+        if let Some(rp) = &self.rows {
             if std::arch::is_x86_feature_detected!("avx512f") {
                 // SAFETY: the CPU has the feature the function is compiled for.
                 unsafe { blocks_rows_avx512(self, rp, xs, us, s, m, out) };
@@ -735,11 +720,11 @@ fn blocks_portable(
 
 /// Every row of [`Dense::stage_rows`] with AVX-512, row-major: in blocks of [`BLOCK`]
 /// rows (the last one short), each row's state and action are loaded a chunk of 16
-/// columns at a time (the columns a pass does not read masked off), their weighted
-/// squares summed into one vector per row for the quadratic part and one per log term,
-/// and the block's vectors reduced across lanes together ([`lane_sums16`]), so that lane l
-/// holds row l's sums. No gathers: a row is two contiguous loads at the insertion task's
-/// 32 states. A row's result depends only on that row.
+/// columns at a time (the columns the cost does not read masked off), their weighted
+/// squares summed into one vector per row for the quadratic part and one for the log
+/// term, and the block's vectors reduced across lanes together ([`lane_sums16`]), so that
+/// lane l holds row l's sums. No gathers: a row is two contiguous loads at the insertion
+/// task's 32 states. A row's result depends only on that row.
 ///
 /// # Safety
 /// The CPU must have AVX-512F.
@@ -754,95 +739,30 @@ unsafe fn blocks_rows_avx512(
     m: usize,
     out: &mut [f32],
 ) {
-    use std::arch::x86_64::*;
     let n = out
         .len()
-        .min(xs.len() / s.max(1))
+        .min(xs.len() / s)
         .min(us.len().checked_div(m).unwrap_or(usize::MAX));
-    let nl = rp.logs.min(MAX_LOGS);
-    let xp = rp.x_chunks * BLOCK;
-    // Lanes of chunk c that lie inside a row of `width` columns.
-    let inside = |c: usize, width: usize| -> u16 {
-        let left = width.saturating_sub(c * BLOCK).min(BLOCK);
-        ((1u32 << left) - 1) as u16
-    };
-    if rp.passes.len() == 1 && rp.u_chunks == 1 {
-        let p = &rp.passes[0];
-        match (rp.x_chunks, nl) {
-            (1, 0) => return rows_one_pass::<1, 0>(d, p, rp, xs, us, s, m, n, out),
-            (1, 1) => return rows_one_pass::<1, 1>(d, p, rp, xs, us, s, m, n, out),
-            (2, 0) => return rows_one_pass::<2, 0>(d, p, rp, xs, us, s, m, n, out),
-            (2, 1) => return rows_one_pass::<2, 1>(d, p, rp, xs, us, s, m, n, out),
-            _ => {}
-        }
-    }
-    for b0 in (0..n).step_by(BLOCK) {
-        let rows = (n - b0).min(BLOCK);
-        let mut quad = [_mm512_setzero_ps(); BLOCK];
-        let mut dist = [[_mm512_setzero_ps(); BLOCK]; MAX_LOGS];
-        for r in 0..rows {
-            let x = xs.as_ptr().add((b0 + r) * s);
-            let u = us.as_ptr().add((b0 + r) * m);
-            let mut q = _mm512_setzero_ps();
-            let mut dk = [_mm512_setzero_ps(); MAX_LOGS];
-            for c in 0..rp.x_chunks {
-                let lanes = inside(c, s);
-                for p in &rp.passes {
-                    // SAFETY: masked-off lanes are not read; the others are columns < s of
-                    // row b0 + r < n, inside xs; the pass vectors are x_chunks · 16 long.
-                    let v = _mm512_maskz_loadu_ps(p.mask[c] & lanes, x.add(c * BLOCK));
-                    let t = _mm512_loadu_ps(p.target.as_ptr().add(c * BLOCK));
-                    let dv = _mm512_sub_ps(v, t);
-                    let sq = _mm512_maskz_mul_ps(p.mask[c] & lanes, dv, dv);
-                    q = _mm512_fmadd_ps(_mm512_loadu_ps(p.wq.as_ptr().add(c * BLOCK)), sq, q);
-                    for (k, acc) in dk[..nl].iter_mut().enumerate() {
-                        let mu = _mm512_loadu_ps(p.mult.as_ptr().add(k * xp + c * BLOCK));
-                        *acc = _mm512_fmadd_ps(mu, sq, *acc);
-                    }
-                }
-            }
-            for c in 0..rp.u_chunks {
-                // SAFETY: as above, for the action row of m columns.
-                let v = _mm512_maskz_loadu_ps(rp.u_mask[c] & inside(c, m), u.add(c * BLOCK));
-                let w = _mm512_loadu_ps(rp.wu.as_ptr().add(c * BLOCK));
-                q = _mm512_fmadd_ps(_mm512_mul_ps(w, v), v, q);
-            }
-            quad[r] = q;
-            for (k, acc) in dk[..nl].iter().enumerate() {
-                dist[k][r] = *acc;
-            }
-        }
-        let q = std::mem::transmute::<__m512, [f32; BLOCK]>(lane_sums16(&quad));
-        let mut dl = [[0f32; BLOCK]; MAX_LOGS];
-        for (a, v) in dl[..nl].iter_mut().zip(&dist[..nl]) {
-            *a = std::mem::transmute::<__m512, [f32; BLOCK]>(lane_sums16(v));
-        }
-        d.finish(
-            q,
-            &dl[..nl],
-            &xs[b0 * s..(b0 + rows) * s],
-            &us[b0 * m..(b0 + rows) * m],
-            s,
-            m,
-            &mut out[b0..b0 + rows],
-        );
+    match (rp.x_chunks, rp.logs) {
+        (1, 0) => rows_kernel::<1, 0>(d, rp, xs, us, s, m, n, out),
+        (1, _) => rows_kernel::<1, 1>(d, rp, xs, us, s, m, n, out),
+        (_, 0) => rows_kernel::<2, 0>(d, rp, xs, us, s, m, n, out),
+        _ => rows_kernel::<2, 1>(d, rp, xs, us, s, m, n, out),
     }
 }
 
-/// [`blocks_rows_avx512`] for its common shape: one pass, `XC` chunks of state columns,
-/// `NL` log terms and one chunk of action columns, with the pass' vectors held in
-/// registers across the rows (the same arithmetic in the same order as the general
-/// loop).
+/// [`blocks_rows_avx512`] for `XC` chunks of state columns and `NL` log terms, the plan's
+/// vectors held in registers across the rows.
 ///
 /// # Safety
-/// The CPU must have AVX-512F; `n` rows of `xs` (stride s) and `us` (stride m) exist.
+/// The CPU must have AVX-512F; `n` rows of `xs` (stride s ≤ 16 · XC) and `us` (stride
+/// m ≤ 16) exist.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 // Indexing by chunk and log term keeps the parallel fixed-size arrays in registers.
 #[allow(clippy::too_many_arguments, clippy::needless_range_loop)]
-unsafe fn rows_one_pass<const XC: usize, const NL: usize>(
+unsafe fn rows_kernel<const XC: usize, const NL: usize>(
     d: &Dense,
-    p: &Pass,
     rp: &RowPlan,
     xs: &[f32],
     us: &[f32],
@@ -852,7 +772,7 @@ unsafe fn rows_one_pass<const XC: usize, const NL: usize>(
     out: &mut [f32],
 ) {
     use std::arch::x86_64::*;
-    let xp = XC * BLOCK;
+    // Lanes of chunk c that lie inside a row of `width` columns.
     let inside = |c: usize, width: usize| -> u16 {
         let left = width.saturating_sub(c * BLOCK).min(BLOCK);
         ((1u32 << left) - 1) as u16
@@ -861,14 +781,14 @@ unsafe fn rows_one_pass<const XC: usize, const NL: usize>(
     let (mut t, mut wq) = ([_mm512_setzero_ps(); XC], [_mm512_setzero_ps(); XC]);
     let mut mu = [[_mm512_setzero_ps(); XC]; NL];
     for c in 0..XC {
-        mask[c] = p.mask[c] & inside(c, s);
-        t[c] = _mm512_loadu_ps(p.target.as_ptr().add(c * BLOCK));
-        wq[c] = _mm512_loadu_ps(p.wq.as_ptr().add(c * BLOCK));
+        mask[c] = rp.mask[c] & inside(c, s);
+        t[c] = _mm512_loadu_ps(rp.target.as_ptr().add(c * BLOCK));
+        wq[c] = _mm512_loadu_ps(rp.wq.as_ptr().add(c * BLOCK));
         for k in 0..NL {
-            mu[k][c] = _mm512_loadu_ps(p.mult.as_ptr().add(k * xp + c * BLOCK));
+            mu[k][c] = _mm512_loadu_ps(rp.mult.as_ptr().add(c * BLOCK));
         }
     }
-    let umask = rp.u_mask[0] & inside(0, m);
+    let umask = rp.u_mask & inside(0, m);
     let wu = _mm512_loadu_ps(rp.wu.as_ptr());
     for b0 in (0..n).step_by(BLOCK) {
         let rows = (n - b0).min(BLOCK);
