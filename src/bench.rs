@@ -572,8 +572,8 @@ pub fn run(opts: &BenchOptions) -> Result<BenchReport, BenchError> {
         // planner pool's workers spinning down and sleeping vCPUs, and ran at 40–80 % of
         // the scan's rate on this VM; there the scan is the roofline.
         let tiled = best.tiled_gflops >= best.sgemm_gflops && best.tiled_gflops > 0.0;
-        let roof = Products::new(&task.layers, best.rows.max(1), threads);
-        let interleave = (threads == 1).then_some((&roof, tiled));
+        let roof = (threads == 1).then(|| Products::new(&task.layers, best.rows.max(1), 1));
+        let interleave = roof.as_ref().map(|r| (r, tiled));
         let mut timed = Vec::new();
         for (cfg, thesis_ms) in &task.planners {
             let name = format!("{}/{}", task.name, cfg.kind_name());

@@ -603,11 +603,12 @@ impl Dense {
         }
     }
 
-    /// One block: `out[l] = c(x_l, u_l)` for the [`BLOCK`] rows of `xs` (BLOCK × s) and
-    /// `us` (BLOCK × m); `gx(xs, j)` / `gu(us, j)` give column j of the block's rows.
+    /// `out[i] = c(x_i, u_i)` over the full blocks of [`BLOCK`] rows of `out` (its length
+    /// a multiple of BLOCK) with the rows in lanes; `gx(xb, j)` / `gu(ub, j)` give column j
+    /// of a block's state rows `xb` (BLOCK × s) and action rows `ub` (BLOCK × m).
     #[allow(clippy::too_many_arguments)]
     #[inline(always)]
-    fn block(
+    fn blocks(
         &self,
         c: &Columns,
         xs: &[f32],
@@ -619,29 +620,33 @@ impl Dense {
         gu: impl Fn(&[f32], usize) -> [f32; BLOCK],
     ) {
         let nl = self.logs.len().min(MAX_LOGS);
-        let mut quad = [0f32; BLOCK];
-        let mut dist = [[0f32; BLOCK]; MAX_LOGS];
-        for (e, (&j, (&t, &w))) in c.col.iter().zip(c.target.iter().zip(&c.wq)).enumerate() {
-            let v = gx(xs, j);
-            let mut d2 = [0f32; BLOCK];
-            for l in 0..BLOCK {
-                let d = v[l] - t;
-                d2[l] = d * d;
-                quad[l] += w * d2[l];
-            }
-            for (dk, &mu) in dist[..nl].iter_mut().zip(&c.mult[e * nl..(e + 1) * nl]) {
+        for (b, o) in out.chunks_exact_mut(BLOCK).enumerate() {
+            let xb = &xs[b * BLOCK * s..(b + 1) * BLOCK * s];
+            let ub = &us[b * BLOCK * m..(b + 1) * BLOCK * m];
+            let mut quad = [0f32; BLOCK];
+            let mut dist = [[0f32; BLOCK]; MAX_LOGS];
+            for (e, (&j, (&t, &w))) in c.col.iter().zip(c.target.iter().zip(&c.wq)).enumerate() {
+                let v = gx(xb, j);
+                let mut d2 = [0f32; BLOCK];
                 for l in 0..BLOCK {
-                    dk[l] += mu * d2[l];
+                    let d = v[l] - t;
+                    d2[l] = d * d;
+                    quad[l] += w * d2[l];
+                }
+                for (dk, &mu) in dist[..nl].iter_mut().zip(&c.mult[e * nl..(e + 1) * nl]) {
+                    for l in 0..BLOCK {
+                        dk[l] += mu * d2[l];
+                    }
                 }
             }
-        }
-        for (&j, &w) in c.ucol.iter().zip(&c.wu) {
-            let v = gu(us, j);
-            for l in 0..BLOCK {
-                quad[l] += w * v[l] * v[l];
+            for (&j, &w) in c.ucol.iter().zip(&c.wu) {
+                let v = gu(ub, j);
+                for l in 0..BLOCK {
+                    quad[l] += w * v[l] * v[l];
+                }
             }
+            self.finish(quad, &dist[..nl], xb, ub, s, m, o);
         }
-        self.finish(quad, &dist[..nl], xs, us, s, m, out);
     }
 
     /// The end of a block: `out[l] = quad[l] + Σ_k w_k · ln(dist[k][l] + α_k)`, a row
@@ -702,20 +707,16 @@ fn blocks_portable(
     m: usize,
     out: &mut [f32],
 ) {
-    for (b, o) in out.chunks_exact_mut(BLOCK).enumerate() {
-        let xb = &xs[b * BLOCK * s..(b + 1) * BLOCK * s];
-        let ub = &us[b * BLOCK * m..(b + 1) * BLOCK * m];
-        d.block(
-            c,
-            xb,
-            ub,
-            s,
-            m,
-            o,
-            |base, col| gather_lanes(base, s, col),
-            |base, col| gather_lanes(base, m, col),
-        );
-    }
+    d.blocks(
+        c,
+        xs,
+        us,
+        s,
+        m,
+        out,
+        |base, col| gather_lanes(base, s, col),
+        |base, col| gather_lanes(base, m, col),
+    );
 }
 
 /// Every row of [`Dense::stage_rows`] with AVX-512, row-major: in blocks of [`BLOCK`]
@@ -902,20 +903,16 @@ unsafe fn blocks_avx2(
             gather_lanes(base, stride, col)
         }
     };
-    for (b, o) in out.chunks_exact_mut(BLOCK).enumerate() {
-        let xb = &xs[b * BLOCK * s..(b + 1) * BLOCK * s];
-        let ub = &us[b * BLOCK * m..(b + 1) * BLOCK * m];
-        d.block(
-            c,
-            xb,
-            ub,
-            s,
-            m,
-            o,
-            |base, col| gather(base, s, ox, col),
-            |base, col| gather(base, m, ou, col),
-        );
-    }
+    d.blocks(
+        c,
+        xs,
+        us,
+        s,
+        m,
+        out,
+        |base, col| gather(base, s, ox, col),
+        |base, col| gather(base, m, ou, col),
+    );
 }
 
 /// A validated stage cost for fixed state and action dimensions.
