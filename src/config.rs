@@ -386,6 +386,18 @@ impl Config {
                 "must be in [0, 1]".into(),
             ));
         }
+        if !(1..=16).contains(&self.model.ensemble) {
+            return Err((
+                "model.ensemble".into(),
+                "must be between 1 and 16 members".into(),
+            ));
+        }
+        if !(self.model.ensemble_spread.is_finite() && self.model.ensemble_spread >= 0.0) {
+            return Err((
+                "model.ensemble_spread".into(),
+                "must be finite and at least 0".into(),
+            ));
+        }
         if self.initial.policy == PolicyKind::Mpc {
             return Err((
                 "initial.policy".into(),

@@ -41,9 +41,13 @@ pub fn state_vector(msg: &robot_state_t, joints: usize, points: usize) -> Result
 }
 
 /// Loads and checks a model file for the controller; the error says why it was refused.
+/// With `[model] ensemble = N` it loads the N member files ([`crate::model::member_path`]).
 pub fn load_model(controller: &mut Controller, path: &Path) -> Result<(), String> {
-    let model = crate::model::file::load(path).map_err(|e| e.to_string())?;
-    controller.set_model(model)
+    let cfg = &controller.config().model;
+    let model = crate::model::file::load_ensemble(path, cfg.ensemble)
+        .map_err(|e| e.to_string())?
+        .with_spread(cfg.ensemble_spread);
+    controller.set_ensemble(model)
 }
 
 pub fn run(config: &Config) -> Result<()> {

@@ -8,7 +8,7 @@ use rand_pcg::Pcg64Mcg;
 
 use crate::config::{Config, PolicyKind};
 use crate::cost::Cost;
-use crate::model::DynamicsModel;
+use crate::model::{DynamicsModel, Ensemble};
 use crate::planner::{self, Planner};
 use crate::seeds::{stream_seed, Stream};
 
@@ -27,7 +27,7 @@ pub struct Controller {
     config: Config,
     cost: Cost,
     planner: Box<dyn Planner>,
-    model: Option<DynamicsModel>,
+    model: Option<Ensemble>,
     policy: PolicyKind,
     rng: Pcg64Mcg,
     x32: Vec<f32>,
@@ -59,8 +59,19 @@ impl Controller {
         })
     }
 
+    /// The config the controller was built from.
+    pub fn config(&self) -> &Config {
+        &self.config
+    }
+
     /// Checks a model against the task and makes it the current one.
     pub fn set_model(&mut self, model: DynamicsModel) -> Result<(), String> {
+        self.set_ensemble(model.into())
+    }
+
+    /// Checks every member of an ensemble model against the task and makes it the
+    /// current model.
+    pub fn set_ensemble(&mut self, model: Ensemble) -> Result<(), String> {
         model
             .validate(self.config.state_dim(), self.config.action_dim())
             .map_err(|e| e.to_string())?;

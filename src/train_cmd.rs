@@ -19,6 +19,18 @@ pub fn train_seed(config: &Config, iteration: i32) -> u64 {
     )
 }
 
+/// The training seed of ensemble member `i` (member 0: the iteration's seed itself).
+fn member_seed(seed: u64, i: usize) -> u64 {
+    if i == 0 {
+        seed
+    } else {
+        stream_seed(
+            seed ^ (i as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15),
+            Stream::Train,
+        )
+    }
+}
+
 /// Trains on `data` (windowed to the config's most recent iterations), writes `out`.
 /// With `init`, training starts from that model file's weights. Returns the report and
 /// the file's sha256.
@@ -37,31 +49,33 @@ pub fn train_to_file(
     if t.is_empty() {
         anyhow::bail!("{}: no usable transitions to train on", data.display());
     }
-    let init = match init {
-        Some(p) => Some(
-            crate::model::file::load(p)
-                .with_context(|| format!("loading the initial model {}", p.display()))?,
-        ),
-        None => None,
-    };
-    let (model, report) = train_from(
-        &t,
-        &config.model,
-        train_seed(config, iteration),
-        init.as_ref(),
-    )
-    .with_context(|| format!("training on {}", data.display()))?;
     if let Some(dir) = out.parent() {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
-    let meta = crate::model::ModelMeta::new(
-        &report,
-        iteration,
-        train_seed(config, iteration),
-        &config.model,
-    );
-    crate::model::file::save(out, &model, &meta)
-        .with_context(|| format!("writing model {}", out.display()))?;
+    let seed = train_seed(config, iteration);
+    let mut first = None;
+    // Member 0 is the model file itself; the others are written first, so that when the
+    // model file appears every member is in place.
+    for i in (0..config.model.ensemble.max(1)).rev() {
+        let init = match init.map(|p| crate::model::member_path(p, i)) {
+            Some(p) if i == 0 || p.is_file() => Some(
+                crate::model::file::load(&p)
+                    .with_context(|| format!("loading the initial model {}", p.display()))?,
+            ),
+            _ => None,
+        };
+        let member_seed = member_seed(seed, i);
+        let (model, report) = train_from(&t, &config.model, member_seed, init.as_ref())
+            .with_context(|| format!("training on {}", data.display()))?;
+        let meta = crate::model::ModelMeta::new(&report, iteration, member_seed, &config.model);
+        let path = crate::model::member_path(out, i);
+        crate::model::file::save(&path, &model, &meta)
+            .with_context(|| format!("writing model {}", path.display()))?;
+        if i == 0 {
+            first = Some(report);
+        }
+    }
+    let report = first.context("no model was trained")?;
     let hash = crate::model::file::file_sha256(out)
         .with_context(|| format!("hashing {}", out.display()))?;
     Ok((report, hash))

@@ -92,6 +92,21 @@ fn insertion_cem_learns_in_a_ci_sized_run() {
     let model = |it: i32| {
         mbmpc::model::load(&dir.join("models").join(format!("model-{it:03}.json"))).expect("model")
     };
+    // The config's ensemble: five members per iteration, each its own network, all
+    // loaded by the controller (it confirmed every model, or the run would have failed).
+    let path = dir
+        .join("models")
+        .join(format!("model-{ITERATIONS:03}.json"));
+    let ensemble = mbmpc::model::load_ensemble(&path, 5).expect("five members");
+    let members = ensemble.members();
+    assert!(
+        members[1..].iter().all(|m| m.mlp != members[0].mlp),
+        "the members are copies of member 0"
+    );
+    assert!(
+        !mbmpc::model::member_path(&path, 5).exists(),
+        "a sixth member was written"
+    );
     let first_model = model(1);
     let (mut first, mut current) = (0.0, 0.0);
     for it in ITERATIONS - 2..=ITERATIONS {

@@ -5,7 +5,8 @@
 //! `cargo test --release --test insertion_oracle -- --ignored --nocapture`;
 //! `ORACLE_CONFIG`, `ORACLE_SAMPLES`, `ORACLE_ITERATIONS`, `ORACLE_STEPS` override the
 //! config file, K, CEM iterations and episode length; `ORACLE_SEED` (default 1) picks the
-//! noisy initial state.
+//! noisy initial state; `ORACLE_START` (seven comma-separated joint angles) starts from
+//! that arm configuration at rest instead, e.g. a learned controller's stalled state.
 
 use std::path::PathBuf;
 use std::sync::Mutex;
@@ -117,6 +118,14 @@ fn oracle_mpc_over_the_true_simulator() {
     };
     let mut real = Plant::load(&cfg.plant).expect("plant");
     real.reset(env_usize("ORACLE_SEED").unwrap_or(1) as u64);
+    if let Ok(start) = std::env::var("ORACLE_START") {
+        let q: Vec<f64> = start
+            .split(',')
+            .map(|v| v.trim().parse().expect("ORACLE_START: seven numbers"))
+            .collect();
+        real.set_state(&q, &vec![0.0; q.len()])
+            .expect("ORACLE_START state");
+    }
     let (mut state_cost, mut input_cost) = (0.0, 0.0);
     for k in 0..steps {
         let x = state_vector(&real.observe());

@@ -108,3 +108,23 @@ fn non_finite_and_inconsistent_files_are_rejected() {
     assert!(save(&path, &model, &meta).is_err());
     assert!(load(&dir.path().join("missing.json")).is_err());
 }
+
+/// An ensemble's members live beside the model file as `<stem>.m<i>.json`; loading one
+/// with a member missing names that member's file.
+#[test]
+fn ensemble_members_load_from_their_files() {
+    use mbmpc::model::{load_ensemble, member_path};
+    let dir = tempfile::tempdir().expect("tempdir");
+    let path = dir.path().join("model-007.json");
+    assert_eq!(member_path(&path, 0), path);
+    assert_eq!(member_path(&path, 2), dir.path().join("model-007.m2.json"));
+    let (model, meta) = small_model();
+    save(&path, &model, &meta).expect("save");
+    save(&member_path(&path, 1), &model, &meta).expect("save member 1");
+    let two = load_ensemble(&path, 2).expect("two members");
+    assert_eq!(two.members().len(), 2);
+    assert_eq!(two.members()[1], model);
+    two.validate(3, 2).expect("fits its task");
+    let err = load_ensemble(&path, 3).expect_err("member 2 is missing");
+    assert!(err.to_string().contains("model-007.m2.json"), "{err}");
+}

@@ -2,7 +2,7 @@
 //! the NaN fallback, the gradient against finite differences, and the config format.
 
 use mbmpc::cost::{Cost, CostConfig};
-use mbmpc::model::{Dynamics, DynamicsModel, Mlp, Normalizer, WeightInit, Workspace};
+use mbmpc::model::{Dynamics, DynamicsModel, Ensemble, Mlp, Normalizer, WeightInit, Workspace};
 use mbmpc::planner::{
     build, Bounds, Cem, Fallback, GradientDescent, PerDim, Planner, PlannerConfig,
 };
@@ -371,26 +371,7 @@ fn gradient_warm_start_shifts_and_reset_zeroes() {
 fn planner_gradient_matches_finite_differences() {
     let mut rng = Pcg64Mcg::seed_from_u64(21);
     let (s, m, h) = (4, 2, 5);
-    let mut mlp = Mlp::init(&[s + m, 16, s], WeightInit::GlorotUniform, &mut rng);
-    for l in &mut mlp.layers {
-        for b in &mut l.bias {
-            *b = rng.gen_range(-0.2..0.2);
-        }
-    }
-    let model = DynamicsModel::new(
-        s,
-        m,
-        Normalizer {
-            mean: vec![0.1; s + m],
-            std: vec![1.5; s + m],
-        },
-        Normalizer {
-            mean: vec![0.0; s],
-            std: vec![0.2; s],
-        },
-        mlp,
-    )
-    .expect("model");
+    let model = small_model(s, m, &mut rng);
     let c = cost(
         "[[terms]]\nkind = \"state_quadratic\"\nindices = [0, 1]\ntarget = [0.3, -0.1]\n\
          [[terms]]\nkind = \"state_quadratic\"\nindices = [2, 3]\nweight = 0.02\n\
@@ -429,6 +410,122 @@ fn planner_gradient_matches_finite_differences() {
         );
     }
     assert!(grad.iter().any(|g| g.abs() > 1e-2));
+}
+
+/// A small learned model with non-trivial normalisations.
+fn small_model(s: usize, m: usize, rng: &mut Pcg64Mcg) -> DynamicsModel {
+    let mut mlp = Mlp::init(&[s + m, 16, s], WeightInit::GlorotUniform, rng);
+    for l in &mut mlp.layers {
+        for b in &mut l.bias {
+            *b = rng.gen_range(-0.2..0.2);
+        }
+    }
+    DynamicsModel::new(
+        s,
+        m,
+        Normalizer {
+            mean: vec![0.1; s + m],
+            std: vec![1.5; s + m],
+        },
+        Normalizer {
+            mean: vec![0.0; s],
+            std: vec![0.2; s],
+        },
+        mlp,
+    )
+    .expect("model")
+}
+
+/// Over an ensemble, gradient descent's value and gradient are the means of its
+/// members' values and gradients.
+#[test]
+fn gradient_over_an_ensemble_is_the_members_mean() {
+    let mut rng = Pcg64Mcg::seed_from_u64(22);
+    let (s, m, h) = (4, 2, 5);
+    let members: Vec<DynamicsModel> = (0..3).map(|_| small_model(s, m, &mut rng)).collect();
+    let c = cost(
+        "[[terms]]\nkind = \"state_quadratic\"\nindices = [0, 1]\ntarget = [0.3, -0.1]\n\
+         [[terms]]\nkind = \"action_quadratic\"\nweight = 0.05\n",
+        s,
+        m,
+    );
+    let mut g = GradientDescent::new(Bounds::new(&[-1.0; 2], &[1.0; 2]).expect("b"), h, 1, 0.1)
+        .expect("gd");
+    let x0 = [0.2f32, -0.3, 0.5, 0.1];
+    let us: Vec<f32> = (0..h * m).map(|_| rng.gen_range(-1.0..1.0)).collect();
+    let (mut want_v, mut want_g) = (0.0f64, vec![0.0f64; h * m]);
+    let mut grad = vec![0.0; h * m];
+    let mut values = Vec::new();
+    for member in &members {
+        let v = g
+            .value_and_gradient(member, &c, &x0, &us, &mut grad)
+            .expect("grad");
+        values.push(v);
+        want_v += f64::from(v) / 3.0;
+        for (w, d) in want_g.iter_mut().zip(&grad) {
+            *w += f64::from(*d) / 3.0;
+        }
+    }
+    assert!(
+        (values[0] - values[1]).abs() > 1e-4,
+        "members should differ"
+    );
+    let ensemble = Ensemble::new(members).expect("ensemble");
+    let v = g
+        .value_and_gradient(&ensemble, &c, &x0, &us, &mut grad)
+        .expect("grad");
+    assert!(
+        (f64::from(v) - want_v).abs() < 1e-5 * want_v.abs().max(1.0),
+        "{v} vs {want_v}"
+    );
+    for (got, want) in grad.iter().zip(&want_g) {
+        assert!((f64::from(*got) - want).abs() < 1e-5, "{got} vs {want}");
+    }
+}
+
+/// An ensemble's mean step and its vector-Jacobian product agree with finite
+/// differences, and building one checks its members.
+#[test]
+fn ensemble_step_is_the_mean_and_checks_members() {
+    let mut rng = Pcg64Mcg::seed_from_u64(23);
+    let (s, m) = (4, 2);
+    let members: Vec<DynamicsModel> = (0..2).map(|_| small_model(s, m, &mut rng)).collect();
+    let ensemble = Ensemble::new(members.clone()).expect("ensemble");
+    let (x, u) = ([0.2f32, -0.3, 0.5, 0.1], [0.4f32, -0.7]);
+    let mut ws = Workspace::new();
+    let (mut a, mut b, mut mean) = (vec![0.0; s], vec![0.0; s], vec![0.0; s]);
+    members[0].step(&x, &u, 1, &mut a, &mut ws);
+    members[1].step(&x, &u, 1, &mut b, &mut ws);
+    ensemble.step(&x, &u, 1, &mut mean, &mut ws);
+    for i in 0..s {
+        assert!((mean[i] - 0.5 * (a[i] + b[i])).abs() < 1e-6);
+    }
+    let gn = [1.0f32, -0.5, 0.25, 2.0];
+    let (mut gx, mut gu) = (vec![0.0; s], vec![0.0; m]);
+    ensemble.vjp(&x, &u, 1, &gn, &mut gx, &mut gu, &mut ws);
+    let eps = 1e-3f32;
+    let dot = |x: &[f32], u: &[f32], ws: &mut Workspace| {
+        let mut out = vec![0.0; s];
+        ensemble.step(x, u, 1, &mut out, ws);
+        out.iter()
+            .zip(&gn)
+            .map(|(o, g)| f64::from(o * g))
+            .sum::<f64>()
+    };
+    for j in 0..m {
+        let (mut up, mut dn) = (u, u);
+        up[j] += eps;
+        dn[j] -= eps;
+        let num = (dot(&x, &up, &mut ws) - dot(&x, &dn, &mut ws)) / (2.0 * f64::from(eps));
+        assert!(
+            (f64::from(gu[j]) - num).abs() < 1e-2 * num.abs().max(1.0),
+            "du{j}"
+        );
+    }
+    assert!(Ensemble::new(Vec::new()).is_err());
+    let other = small_model(5, m, &mut rng);
+    let err = Ensemble::new(vec![members[0].clone(), other]).expect_err("dims differ");
+    assert!(err.to_string().contains("member 1"), "{err}");
 }
 
 #[test]

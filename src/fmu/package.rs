@@ -133,10 +133,16 @@ pub fn package(opts: &Options) -> Result<Packaged, FmuError> {
                 .model
                 .as_ref()
                 .ok_or_else(|| FmuError::Invalid("the controller FMU needs --model".into()))?;
-            let model = crate::model::file::load(model_path)?;
+            // With `[model] ensemble = N`, the members go beside it as model.m<i>.json.
+            let members = cfg.model.ensemble.max(1);
+            let model = crate::model::file::load_ensemble(model_path, members)?;
             model.validate(cfg.state_dim(), cfg.action_dim())?;
-            let bytes = std::fs::read(model_path).map_err(FmuError::io(model_path))?;
-            resources.push(("model.json".into(), bytes));
+            for i in 0..members {
+                let path = crate::model::member_path(model_path, i);
+                let bytes = std::fs::read(&path).map_err(FmuError::io(&path))?;
+                let name = crate::model::member_path(Path::new("model.json"), i);
+                resources.push((name.display().to_string(), bytes));
+            }
             let (vars, _) = super::controller::variables(&cfg);
             (
                 vars.vars,

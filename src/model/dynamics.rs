@@ -43,6 +43,17 @@ pub trait Dynamics: Sync {
     fn mlp_step(&self) -> Option<MlpStep<'_>> {
         None
     }
+    /// The parts of every member when the model is an ensemble of learned MLP steps
+    /// ([`Ensemble`]), so that a planner can score each candidate under every member and
+    /// average; by default the one [`Dynamics::mlp_step`], if any.
+    fn mlp_members(&self) -> Vec<MlpStep<'_>> {
+        self.mlp_step().into_iter().collect()
+    }
+    /// For an ensemble, the weight of the members' spread (standard deviation) of a
+    /// candidate's cost added to their mean; 0 (risk-neutral) by default.
+    fn ensemble_spread(&self) -> f32 {
+        0.0
+    }
 }
 
 /// The parts of a model `x' = x + out_std · mlp(([x, u] − in_mean) / in_std) + out_mean`.
@@ -388,5 +399,153 @@ impl Dynamics for DynamicsModel {
                 gu[i * m + j] = row[s + j] / std[s + j];
             }
         }
+    }
+}
+
+/// An ensemble of learned models of the same task, trained on the same data from
+/// different seeds (`[model] ensemble = N`). Its [`Dynamics::step`] is the members' mean
+/// prediction; the planners instead score every candidate under each member and average
+/// the costs ([`Dynamics::mlp_members`]), so a plan is good under every member, not under
+/// one member's error (Chua et al., PETS, 2018). One member behaves exactly as that
+/// member.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Ensemble {
+    members: Vec<DynamicsModel>,
+    spread: f32,
+}
+
+impl Ensemble {
+    /// An ensemble of `members`: at least one, all of the same dimensions.
+    pub fn new(members: Vec<DynamicsModel>) -> Result<Ensemble, ModelError> {
+        let Some(first) = members.first() else {
+            return Err(ModelError::Invalid("an ensemble needs a member".into()));
+        };
+        let (s, m) = (first.state_dim, first.action_dim);
+        if let Some(i) = members
+            .iter()
+            .position(|d| d.state_dim != s || d.action_dim != m)
+        {
+            return Err(ModelError::Invalid(format!(
+                "ensemble member {i} has state/action dims {}/{}, member 0 {s}/{m}",
+                members[i].state_dim, members[i].action_dim
+            )));
+        }
+        Ok(Ensemble {
+            members,
+            spread: 0.0,
+        })
+    }
+
+    /// The weight of the members' spread in a planner's candidate cost
+    /// ([`Dynamics::ensemble_spread`]).
+    pub fn with_spread(mut self, spread: f32) -> Ensemble {
+        self.spread = spread;
+        self
+    }
+
+    /// The members.
+    pub fn members(&self) -> &[DynamicsModel] {
+        &self.members
+    }
+
+    /// Checks every member against the task's dimensions.
+    pub fn validate(&self, state_dim: usize, action_dim: usize) -> Result<(), ModelError> {
+        for (i, member) in self.members.iter().enumerate() {
+            member.validate(state_dim, action_dim).map_err(|e| {
+                if self.members.len() == 1 {
+                    e
+                } else {
+                    ModelError::Invalid(format!("ensemble member {i}: {e}"))
+                }
+            })?;
+        }
+        Ok(())
+    }
+}
+
+impl From<DynamicsModel> for Ensemble {
+    fn from(model: DynamicsModel) -> Ensemble {
+        Ensemble {
+            members: vec![model],
+            spread: 0.0,
+        }
+    }
+}
+
+impl Dynamics for Ensemble {
+    fn state_dim(&self) -> usize {
+        self.members[0].state_dim
+    }
+
+    fn action_dim(&self) -> usize {
+        self.members[0].action_dim
+    }
+
+    /// The members' mean next state.
+    fn step(&self, xs: &[f32], us: &[f32], n: usize, x_next: &mut [f32], ws: &mut Workspace) {
+        if let [one] = self.members.as_slice() {
+            return one.step(xs, us, n, x_next, ws);
+        }
+        let len = n * self.state_dim();
+        let mut sum = vec![0f32; len];
+        for member in &self.members {
+            member.step(xs, us, n, &mut x_next[..len], ws);
+            for (a, v) in sum.iter_mut().zip(&x_next[..len]) {
+                *a += v;
+            }
+        }
+        let k = self.members.len() as f32;
+        for (o, a) in x_next[..len].iter_mut().zip(&sum) {
+            *o = a / k;
+        }
+    }
+
+    /// The vector-Jacobian product of the mean step (each member's step is recomputed).
+    fn vjp(
+        &self,
+        xs: &[f32],
+        us: &[f32],
+        n: usize,
+        g_next: &[f32],
+        gx: &mut [f32],
+        gu: &mut [f32],
+        ws: &mut Workspace,
+    ) {
+        if let [one] = self.members.as_slice() {
+            return one.vjp(xs, us, n, g_next, gx, gu, ws);
+        }
+        let (s, m) = (self.state_dim(), self.action_dim());
+        let k = self.members.len() as f32;
+        let scaled: Vec<f32> = g_next[..n * s].iter().map(|g| g / k).collect();
+        let (mut sx, mut su) = (vec![0f32; n * s], vec![0f32; n * m]);
+        let (mut mx, mut mu) = (vec![0f32; n * s], vec![0f32; n * m]);
+        let mut next = vec![0f32; n * s];
+        for member in &self.members {
+            member.step(xs, us, n, &mut next, ws);
+            member.vjp(xs, us, n, &scaled, &mut mx, &mut mu, ws);
+            for (a, v) in sx.iter_mut().zip(&mx) {
+                *a += v;
+            }
+            for (a, v) in su.iter_mut().zip(&mu) {
+                *a += v;
+            }
+        }
+        gx[..n * s].copy_from_slice(&sx);
+        gu[..n * m].copy_from_slice(&su);
+    }
+
+    fn mlp_step(&self) -> Option<MlpStep<'_>> {
+        match self.members.as_slice() {
+            [one] => one.mlp_step(),
+            _ => None,
+        }
+    }
+
+    fn mlp_members(&self) -> Vec<MlpStep<'_>> {
+        self.members.iter().filter_map(|d| d.mlp_step()).collect()
+    }
+
+    fn ensemble_spread(&self) -> f32 {
+        self.spread
     }
 }

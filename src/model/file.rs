@@ -171,6 +171,28 @@ fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), ModelError> {
 }
 
 /// Reads a model file and checks it (format, version, shapes, finite values).
+/// The file of ensemble member `i` of the model in `path`: `path` itself for member 0,
+/// `<stem>.m<i>.json` beside it for the others (`models/model-007.m2.json`).
+pub fn member_path(path: &Path, i: usize) -> std::path::PathBuf {
+    if i == 0 {
+        return path.to_path_buf();
+    }
+    let stem = path
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    path.with_file_name(format!("{stem}.m{i}.json"))
+}
+
+/// Loads the `members` files of an ensemble model ([`member_path`]); the error names the
+/// file that failed.
+pub fn load_ensemble(path: &Path, members: usize) -> Result<crate::model::Ensemble, ModelError> {
+    let models = (0..members.max(1))
+        .map(|i| load(&member_path(path, i)))
+        .collect::<Result<Vec<_>, _>>()?;
+    crate::model::Ensemble::new(models)
+}
+
 pub fn load(path: &Path) -> Result<DynamicsModel, ModelError> {
     load_with_meta(path).map(|(m, _)| m)
 }

@@ -10,8 +10,8 @@ pub mod mlp;
 pub mod train;
 
 pub use data::{DataError, Transitions};
-pub use dynamics::{Dynamics, DynamicsModel, MlpStep, Normalizer};
-pub use file::{file_sha256, load, load_with_meta, save, ModelMeta};
+pub use dynamics::{Dynamics, DynamicsModel, Ensemble, MlpStep, Normalizer};
+pub use file::{file_sha256, load, load_ensemble, load_with_meta, member_path, save, ModelMeta};
 pub use mlp::{Mlp, WeightInit, Workspace};
 pub use train::{renormalize, train, train_from, TrainConfig, TrainError, TrainReport};
 

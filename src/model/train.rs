@@ -55,6 +55,16 @@ pub struct TrainConfig {
     /// so training begins from the same function and accumulates over iterations.
     /// Default false (every model from scratch).
     pub warm_start: bool,
+    /// Members of the model: N networks of the same shape trained on the same data from
+    /// different seeds (member i ≥ 1 in `<model>.m<i>.json` beside the model file, warm
+    /// started from the previous iteration's member i). The planners score each candidate
+    /// under every member and average the costs, so a plan has to be good under all of
+    /// them. Default 1 (one network, as in the thesis).
+    pub ensemble: usize,
+    /// With an ensemble, a candidate's planned cost is the members' mean plus this weight
+    /// times their standard deviation: > 0 prefers plans the members agree on (random
+    /// shooting and CEM; gradient descent minimises the mean). Default 0.
+    pub ensemble_spread: f32,
 }
 
 impl Default for TrainConfig {
@@ -72,6 +82,8 @@ impl Default for TrainConfig {
             init: WeightInit::GlorotUniform,
             normalize_output: true,
             warm_start: false,
+            ensemble: 1,
+            ensemble_spread: 0.0,
         }
     }
 }

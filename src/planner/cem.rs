@@ -17,7 +17,7 @@ use rand_distr::{Distribution, StandardNormal};
 use rand_pcg::Pcg64Mcg;
 
 use super::population::{Lanes, Population, Sampler};
-use super::rollout::Folded;
+use super::rollout::FoldedSet;
 use super::{
     argmin_finite, check_dims, Bounds, Dynamics, Fallback, PerDim, Plan, PlanError, Planner,
 };
@@ -84,7 +84,7 @@ pub struct Cem {
     /// Whether `mean` holds a previous solution to shift.
     warm: bool,
     population: Population,
-    folded: Folded,
+    folded: FoldedSet,
     order: Vec<usize>,
     /// The elites' sequences of the current iteration, e × H × m.
     elite_seqs: Vec<f32>,
@@ -134,7 +134,7 @@ impl Cem {
             population: Population::new(p.samples, h, m, threads),
             order: (0..p.samples).collect(),
             elite_seqs: vec![0.0; p.elites * h * m],
-            folded: Folded::default(),
+            folded: FoldedSet::default(),
             one_cost: vec![0.0; 1],
             bounds,
         };

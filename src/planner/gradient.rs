@@ -7,7 +7,7 @@
 //! unconstrained and relies on the input penalty; projection keeps the same update inside
 //! the bounds).
 
-use super::rollout::{Folded, StepModel, VjpScratch};
+use super::rollout::{FoldedSet, StepModel, VjpScratch};
 use super::{check_dims, Bounds, Dynamics, Fallback, Plan, PlanError, Planner};
 use crate::cost::Cost;
 use crate::model::Workspace;
@@ -26,7 +26,7 @@ pub struct GradientDescent {
     /// States x_0..x_H, (H + 1) × s.
     xs: Vec<f32>,
     /// The learned model with its normalisations folded in (refolded every plan).
-    folded: Folded,
+    folded: FoldedSet,
     /// One recorded model pass per step: the hidden activations of the folded model, or
     /// the workspace of any other.
     hidden: Vec<Vec<Vec<f32>>>,
@@ -41,6 +41,8 @@ pub struct GradientDescent {
     stage: Vec<f32>,
     /// The safe action (zero clamped to the bounds), the warm start's new last step.
     safe: Vec<f32>,
+    /// One ensemble member's gradient.
+    member_grad: Vec<f32>,
 }
 
 impl GradientDescent {
@@ -70,7 +72,8 @@ impl GradientDescent {
             warm: false,
             grad: vec![0.0; horizon * m],
             xs: Vec::new(),
-            folded: Folded::default(),
+            folded: FoldedSet::default(),
+            member_grad: Vec::new(),
             hidden: vec![Vec::new(); horizon],
             ws: (0..horizon).map(|_| Workspace::new()).collect(),
             join: Vec::new(),
@@ -121,7 +124,22 @@ impl GradientDescent {
         Ok(v)
     }
 
+    /// V(us) from x0: for an ensemble, the mean over its members.
     fn forward(&mut self, model: StepModel<'_>, cost: &Cost, x0: &[f32], us: &[f32]) -> f32 {
+        match model {
+            StepModel::Ensemble(set) => {
+                let nets = set.nets();
+                let mut v = 0.0;
+                for net in nets {
+                    v += self.forward_one(StepModel::Folded(net), cost, x0, us);
+                }
+                v / nets.len() as f32
+            }
+            _ => self.forward_one(model, cost, x0, us),
+        }
+    }
+
+    fn forward_one(&mut self, model: StepModel<'_>, cost: &Cost, x0: &[f32], us: &[f32]) -> f32 {
         let (s, m) = (x0.len(), self.bounds.dim());
         self.xs.resize((self.horizon + 1) * s, 0.0);
         self.xs[..s].copy_from_slice(x0);
@@ -135,6 +153,8 @@ impl GradientDescent {
                     f.step_rows(x, u, 1, x_next, &mut self.hidden[t], &mut self.join)
                 }
                 StepModel::Generic(model) => model.step(x, u, 1, x_next, &mut self.ws[t]),
+                // forward() passes the members one at a time.
+                StepModel::Ensemble(_) => {}
             }
             cost.stage_batch(&rest[..s], u, 1, &mut self.stage);
             v += self.stage[0];
@@ -142,6 +162,7 @@ impl GradientDescent {
         v
     }
 
+    /// V(us) and dV/dus into `grad`: for an ensemble, the means over its members.
     fn backprop(
         &mut self,
         model: StepModel<'_>,
@@ -150,8 +171,38 @@ impl GradientDescent {
         us: &[f32],
         grad: &mut [f32],
     ) -> f32 {
+        let StepModel::Ensemble(set) = model else {
+            return self.backprop_one(model, cost, x0, us, grad);
+        };
+        let nets = set.nets();
+        let mut member = std::mem::take(&mut self.member_grad);
+        member.resize(grad.len(), 0.0);
+        grad.fill(0.0);
+        let mut v = 0.0;
+        for net in nets {
+            v += self.backprop_one(StepModel::Folded(net), cost, x0, us, &mut member);
+            for (g, d) in grad.iter_mut().zip(&member) {
+                *g += d;
+            }
+        }
+        self.member_grad = member;
+        let k = nets.len() as f32;
+        for g in grad.iter_mut() {
+            *g /= k;
+        }
+        v / k
+    }
+
+    fn backprop_one(
+        &mut self,
+        model: StepModel<'_>,
+        cost: &Cost,
+        x0: &[f32],
+        us: &[f32],
+        grad: &mut [f32],
+    ) -> f32 {
         let (s, m) = (x0.len(), self.bounds.dim());
-        let v = self.forward(model, cost, x0, us);
+        let v = self.forward_one(model, cost, x0, us);
         self.lambda.resize(s, 0.0);
         self.lambda.fill(0.0);
         self.gx.resize(s, 0.0);
@@ -182,6 +233,8 @@ impl GradientDescent {
                     &mut self.gu,
                     &mut self.ws[t],
                 ),
+                // backprop() passes the members one at a time.
+                StepModel::Ensemble(_) => {}
             }
             for d in 0..m {
                 grad[t * m + d] = self.gu[d] + self.cgu[d];

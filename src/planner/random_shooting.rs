@@ -9,7 +9,7 @@ use rand::{RngCore, SeedableRng};
 use rand_pcg::Pcg64Mcg;
 
 use super::population::{Lanes, Population, Sampler, LANES};
-use super::rollout::Folded;
+use super::rollout::FoldedSet;
 use super::{
     argmin_finite, check_dims, Bounds, Dynamics, Fallback, PerDim, Plan, PlanError, Planner,
 };
@@ -85,7 +85,7 @@ pub struct RandomShooting {
     horizon: usize,
     rng: Pcg64Mcg,
     population: Population,
-    folded: Folded,
+    folded: FoldedSet,
 }
 
 impl RandomShooting {
@@ -126,7 +126,7 @@ impl RandomShooting {
             .collect();
         Ok(RandomShooting {
             population: Population::new(samples, horizon, m, threads),
-            folded: Folded::default(),
+            folded: FoldedSet::default(),
             bounds,
             uniform: Uniform {
                 lo: sample_lo.repeat(LANES),

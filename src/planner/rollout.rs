@@ -29,41 +29,72 @@ pub(crate) struct Folded {
     transposed: Vec<Vec<f32>>,
 }
 
-/// The model a rollout steps: the folded MLP or any [`Dynamics`].
-#[derive(Clone, Copy)]
-pub(crate) enum StepModel<'a> {
-    /// The learned model, normalisations folded into the weights.
-    Folded(&'a Folded),
-    /// Any model, through [`Dynamics::step`].
-    Generic(&'a dyn Dynamics),
+/// The folded members of the model a planner plans over: one for a learned model, N
+/// for an ensemble ([`Dynamics::mlp_members`]); reused across plans.
+#[derive(Debug, Default)]
+pub(crate) struct FoldedSet {
+    nets: Vec<Folded>,
+    /// Weight of the members' spread in a candidate's cost ([`Dynamics::ensemble_spread`]).
+    spread: f32,
 }
 
-impl Folded {
-    /// Folds `model`'s normalisations into this copy of its weights when it is the
-    /// learned MLP step (and every folded value is finite); the model to roll out with.
-    /// Allocates only when the model's shapes change.
+impl FoldedSet {
+    /// The folded members.
+    pub(crate) fn nets(&self) -> &[Folded] {
+        &self.nets
+    }
+
+    /// Folds every member of `model` (see [`Folded::load`]): [`StepModel::Folded`] for one,
+    /// [`StepModel::Ensemble`] for several, [`StepModel::Generic`] when the model is no
+    /// learned MLP or a folded value is not finite.
     pub(crate) fn load<'a>(&'a mut self, model: &'a dyn Dynamics) -> StepModel<'a> {
         self.load_with(model, false)
     }
 
-    /// [`Folded::load`], and with `transposed` each folded layer's weights also kept
-    /// transposed (`outputs × inputs`), which [`Folded::vjp`] needs.
+    /// [`FoldedSet::load`], keeping the transposed weights [`Folded::vjp`] needs.
     pub(crate) fn load_with<'a>(
         &'a mut self,
         model: &'a dyn Dynamics,
         transposed: bool,
     ) -> StepModel<'a> {
-        match model.mlp_step() {
-            Some(step) if self.fold(&step, model.state_dim()) => {
-                if transposed {
-                    self.transpose();
-                }
-                StepModel::Folded(self)
+        let members = model.mlp_members();
+        if members.is_empty() {
+            return StepModel::Generic(model);
+        }
+        self.nets.truncate(members.len());
+        while self.nets.len() < members.len() {
+            self.nets.push(Folded::default());
+        }
+        for (net, step) in self.nets.iter_mut().zip(&members) {
+            if !net.fold(step, model.state_dim()) {
+                return StepModel::Generic(model);
             }
-            _ => StepModel::Generic(model),
+            if transposed {
+                net.transpose();
+            }
+        }
+        self.spread = model.ensemble_spread();
+        match self.nets.as_slice() {
+            [one] => StepModel::Folded(one),
+            _ => StepModel::Ensemble(self),
         }
     }
+}
 
+/// The model a rollout steps: the folded MLP, an ensemble of them, or any [`Dynamics`].
+#[derive(Clone, Copy)]
+pub(crate) enum StepModel<'a> {
+    /// The learned model, normalisations folded into the weights.
+    Folded(&'a Folded),
+    /// An ensemble of learned models (at least two), each folded: a candidate's cost is
+    /// the mean of its costs under each member, plus the spread weight times their
+    /// standard deviation.
+    Ensemble(&'a FoldedSet),
+    /// Any model, through [`Dynamics::step`].
+    Generic(&'a dyn Dynamics),
+}
+
+impl Folded {
     fn fold(&mut self, step: &MlpStep<'_>, state_dim: usize) -> bool {
         let src = &step.mlp.layers;
         let n_layers = src.len();
@@ -134,6 +165,10 @@ pub(crate) struct Scratch {
     /// The joined input row of the `sgemm` path.
     join: Vec<f32>,
     stage: Vec<f32>,
+    /// One ensemble member's costs.
+    member: Vec<f32>,
+    /// The sums of the members' squared costs.
+    member_sq: Vec<f32>,
     ws: Workspace,
 }
 
@@ -159,32 +194,77 @@ impl StepModel<'_> {
         costs: &mut [f32],
         sc: &mut Scratch,
     ) {
-        let s = x0.len();
-        sc.xs.clear();
-        for _ in 0..n {
-            sc.xs.extend_from_slice(x0);
-        }
-        fit(&mut sc.x_next, n * s);
-        fit(&mut sc.stage, n);
-        costs[..n].fill(0.0);
-        for t in 0..horizon {
-            let us = &seqs[t * n * m..(t + 1) * n * m];
-            match self {
-                StepModel::Folded(f) => f.step(us, n, sc),
-                StepModel::Generic(model) => {
-                    model.step(&sc.xs, us, n, &mut sc.x_next[..n * s], &mut sc.ws)
+        let one = match self {
+            StepModel::Folded(f) => Ok(*f),
+            StepModel::Generic(model) => Err(*model),
+            StepModel::Ensemble(set) => {
+                let mut member = std::mem::take(&mut sc.member);
+                let mut sq = std::mem::take(&mut sc.member_sq);
+                fit(&mut member, n);
+                sq.clear();
+                sq.resize(n, 0.0);
+                costs[..n].fill(0.0);
+                for net in &set.nets {
+                    rollout(Ok(net), cost, x0, seqs, n, horizon, m, &mut member, sc);
+                    for ((c, q), v) in costs[..n].iter_mut().zip(&mut sq).zip(&member[..n]) {
+                        *c += v;
+                        *q += v * v;
+                    }
                 }
+                let k = set.nets.len() as f32;
+                for (c, q) in costs[..n].iter_mut().zip(&sq) {
+                    let mean = *c / k;
+                    *c = if set.spread == 0.0 {
+                        mean
+                    } else {
+                        mean + set.spread * (q / k - mean * mean).max(0.0).sqrt()
+                    };
+                }
+                sc.member = member;
+                sc.member_sq = sq;
+                return;
             }
-            cost.stage_batch(&sc.x_next[..n * s], us, n, &mut sc.stage);
-            for (c, st) in costs.iter_mut().zip(&sc.stage[..n]) {
-                *c += st;
-            }
-            std::mem::swap(&mut sc.xs, &mut sc.x_next);
+        };
+        rollout(one, cost, x0, seqs, n, horizon, m, costs, sc);
+    }
+}
+
+/// [`StepModel::costs`] through one model: the folded MLP (`Ok`) or any other.
+#[allow(clippy::too_many_arguments)]
+fn rollout(
+    model: Result<&Folded, &dyn Dynamics>,
+    cost: &Cost,
+    x0: &[f32],
+    seqs: &[f32],
+    n: usize,
+    horizon: usize,
+    m: usize,
+    costs: &mut [f32],
+    sc: &mut Scratch,
+) {
+    let s = x0.len();
+    sc.xs.clear();
+    for _ in 0..n {
+        sc.xs.extend_from_slice(x0);
+    }
+    fit(&mut sc.x_next, n * s);
+    fit(&mut sc.stage, n);
+    costs[..n].fill(0.0);
+    for t in 0..horizon {
+        let us = &seqs[t * n * m..(t + 1) * n * m];
+        match model {
+            Ok(f) => f.step(us, n, sc),
+            Err(model) => model.step(&sc.xs, us, n, &mut sc.x_next[..n * s], &mut sc.ws),
         }
-        for c in costs[..n].iter_mut() {
-            if !c.is_finite() {
-                *c = f32::INFINITY;
-            }
+        cost.stage_batch(&sc.x_next[..n * s], us, n, &mut sc.stage);
+        for (c, st) in costs.iter_mut().zip(&sc.stage[..n]) {
+            *c += st;
+        }
+        std::mem::swap(&mut sc.xs, &mut sc.x_next);
+    }
+    for c in costs[..n].iter_mut() {
+        if !c.is_finite() {
+            *c = f32::INFINITY;
         }
     }
 }
@@ -320,7 +400,7 @@ pub(crate) struct VjpScratch {
 mod tests {
     use super::*;
     use crate::cost::CostConfig;
-    use crate::model::{DynamicsModel, Mlp, Normalizer, WeightInit};
+    use crate::model::{DynamicsModel, Ensemble, Mlp, Normalizer, WeightInit};
     use rand::{Rng, SeedableRng};
     use rand_pcg::Pcg64Mcg;
 
@@ -355,7 +435,7 @@ mod tests {
             let (n, h) = (29, 4);
             let x0: Vec<f32> = (0..s).map(|_| rng.gen_range(-1.0..1.0)).collect();
             let seqs: Vec<f32> = (0..h * n * m).map(|_| rng.gen_range(-1.0..1.0)).collect();
-            let mut folded = Folded::default();
+            let mut folded = FoldedSet::default();
             let fast = folded.load(&dyn_model);
             assert!(matches!(fast, StepModel::Folded(_)));
             let (mut got, mut want) = (vec![0.0; n], vec![0.0; n]);
@@ -392,7 +472,7 @@ mod tests {
                 (vec![0.0; s], vec![0.0; s], vec![0.0; m]);
             dyn_model.step(&x, &u, 1, &mut want_next, &mut ws);
             dyn_model.vjp(&x, &u, 1, &g, &mut want_gx, &mut want_gu, &mut ws);
-            let mut folded = Folded::default();
+            let mut folded = FoldedSet::default();
             let StepModel::Folded(f) = folded.load_with(&dyn_model, true) else {
                 panic!("not folded");
             };
@@ -409,5 +489,69 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// An ensemble's cost of a candidate is the mean of its members' costs, plus the
+    /// spread weight times their standard deviation.
+    #[test]
+    fn the_ensemble_cost_is_the_members_mean_plus_spread() {
+        let mut rng = Pcg64Mcg::seed_from_u64(10);
+        let sizes: &[usize] = &[39, 64, 32];
+        let members: Vec<DynamicsModel> = (0..3).map(|_| model(sizes, &mut rng)).collect();
+        let (s, m) = (32, 7);
+        let cfg: CostConfig = toml::from_str(
+            "[[terms]]\nkind = \"state_quadratic\"\nindices = [0, 5, 31]\n\
+             [[terms]]\nkind = \"action_quadratic\"\nweight = 0.1\n",
+        )
+        .expect("cost");
+        let cost = Cost::new(&cfg, s, m).expect("cost");
+        let (n, h) = (21, 3);
+        let x0: Vec<f32> = (0..s).map(|_| rng.gen_range(-1.0..1.0)).collect();
+        let seqs: Vec<f32> = (0..h * n * m).map(|_| rng.gen_range(-1.0..1.0)).collect();
+        let mut sc = Scratch::default();
+        let each: Vec<Vec<f32>> = members
+            .iter()
+            .map(|d| {
+                let mut c = vec![0.0; n];
+                FoldedSet::default()
+                    .load(d)
+                    .costs(&cost, &x0, &seqs, n, h, m, &mut c, &mut sc);
+                c
+            })
+            .collect();
+        assert!(
+            each[0]
+                .iter()
+                .zip(&each[1])
+                .any(|(a, b)| (a - b).abs() > 1e-3),
+            "the members should disagree"
+        );
+        for spread in [0.0f32, 1.5] {
+            let ensemble = Ensemble::new(members.clone())
+                .expect("ensemble")
+                .with_spread(spread);
+            let mut set = FoldedSet::default();
+            let fast = set.load(&ensemble);
+            assert!(matches!(fast, StepModel::Ensemble(_)));
+            let mut got = vec![0.0; n];
+            fast.costs(&cost, &x0, &seqs, n, h, m, &mut got, &mut sc);
+            for (j, g) in got.iter().enumerate() {
+                let v: Vec<f64> = each.iter().map(|c| f64::from(c[j])).collect();
+                let mean = v.iter().sum::<f64>() / 3.0;
+                let sd = (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / 3.0).sqrt();
+                let want = mean + f64::from(spread) * sd;
+                assert!(
+                    (f64::from(*g) - want).abs() <= 1e-4 * want.abs().max(1.0),
+                    "spread {spread}, row {j}: {g} vs {want}"
+                );
+            }
+        }
+        // One member is that member, bit for bit.
+        let one = Ensemble::from(members[0].clone());
+        let mut got = vec![0.0; n];
+        FoldedSet::default()
+            .load(&one)
+            .costs(&cost, &x0, &seqs, n, h, m, &mut got, &mut sc);
+        assert_eq!(got, each[0]);
     }
 }
