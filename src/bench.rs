@@ -26,7 +26,7 @@ use thiserror::Error;
 
 use crate::cost::{Cost, CostConfig, CostError};
 use crate::model::mlp::{dense_product, matmul, Layer};
-use crate::model::{DynamicsModel, Mlp, ModelError, Normalizer, WeightInit};
+use crate::model::{DynamicsModel, Ensemble, Mlp, ModelError, Normalizer, WeightInit};
 use crate::planner::{self, PerDim, PlanError, PlannerConfig};
 
 /// Errors of the benchmark (all of them bugs in its fixed settings).
@@ -58,6 +58,9 @@ pub struct BenchOptions {
     pub plans: usize,
     /// Untimed plans before the timed ones. Default 20.
     pub warmup: usize,
+    /// Members of the model planned over (`[model] ensemble`): each plan scores every
+    /// candidate under each of them. Default 1.
+    pub ensemble: usize,
     /// Only the planners whose "task/planner" name contains this (for profiling; `mbmpc
     /// bench` reads it from the environment variable `MBMPC_BENCH_ONLY`). Default: all.
     pub only: Option<String>,
@@ -68,6 +71,7 @@ impl Default for BenchOptions {
         BenchOptions {
             threads: 1,
             plans: 200,
+            ensemble: 1,
             warmup: 20,
             only: None,
         }
@@ -141,6 +145,8 @@ pub struct BenchReport {
     pub plans: usize,
     /// Untimed warm-up plans per planner.
     pub warmup: usize,
+    /// Members of the model each plan is scored under.
+    pub ensemble: usize,
     /// The matrix-product rate per task.
     pub roofline: Vec<Roofline>,
     /// Per planner.
@@ -151,7 +157,7 @@ pub struct BenchReport {
 struct Task {
     name: &'static str,
     layers: Vec<usize>,
-    model: DynamicsModel,
+    model: Ensemble,
     cost: Cost,
     lo: Vec<f32>,
     hi: Vec<f32>,
@@ -169,10 +175,28 @@ kind = "action_quadratic"
 weight = 0.1
 "#;
 
-/// A model of the given shape with Glorot weights from a fixed seed; its output is
-/// scaled to small state changes (output std 0.01) as a trained model's would be.
-fn model(state_dim: usize, action_dim: usize, hidden: usize) -> Result<DynamicsModel, BenchError> {
-    let mut rng = Pcg64Mcg::seed_from_u64(0);
+/// `members` models of the given shape, each with Glorot weights from a fixed seed.
+fn ensemble(
+    state_dim: usize,
+    action_dim: usize,
+    hidden: usize,
+    members: usize,
+) -> Result<Ensemble, BenchError> {
+    let models = (0..members.max(1) as u64)
+        .map(|seed| model(state_dim, action_dim, hidden, seed))
+        .collect::<Result<Vec<_>, _>>()?;
+    Ok(Ensemble::new(models)?)
+}
+
+/// A model of the given shape with Glorot weights from `seed`; its output is scaled to
+/// small state changes (output std 0.01) as a trained model's would be.
+fn model(
+    state_dim: usize,
+    action_dim: usize,
+    hidden: usize,
+    seed: u64,
+) -> Result<DynamicsModel, BenchError> {
+    let mut rng = Pcg64Mcg::seed_from_u64(seed);
     let layers = [state_dim + action_dim, hidden, state_dim];
     let mlp = Mlp::init(&layers, WeightInit::GlorotUniform, &mut rng);
     let mut input_norm = Normalizer::identity(state_dim + action_dim);
@@ -230,7 +254,7 @@ fn gradient(horizon: usize, steps: usize) -> PlannerConfig {
 
 /// The thesis' two tasks (4.3, 4.4) with its planner settings and its timings (Tables 4.1
 /// and 4.2 give the insertion task's ms per step).
-fn tasks() -> Result<Vec<Task>, BenchError> {
+fn tasks(members: usize) -> Result<Vec<Task>, BenchError> {
     let lo = vec![-6.0f32, -6.0, -6.0, -2.0, -1.0, -1.0, -1.0];
     let hi = lo.iter().map(|v| -v).collect();
     let mut rng = Pcg64Mcg::seed_from_u64(1);
@@ -238,7 +262,7 @@ fn tasks() -> Result<Vec<Task>, BenchError> {
     let insertion = Task {
         name: "insertion",
         layers: vec![39, 64, 32],
-        model: model(32, 7, 64)?,
+        model: ensemble(32, 7, 64, members)?,
         // Eq. 4.16 with arbitrary targets (the model's weights are random anyway).
         cost: Cost::new(
             &CostConfig::insertion(
@@ -269,7 +293,7 @@ fn tasks() -> Result<Vec<Task>, BenchError> {
     let cartpole = Task {
         name: "cartpole",
         layers: vec![5, 32, 4],
-        model: model(4, 1, 32)?,
+        model: ensemble(4, 1, 32, members)?,
         cost: cost(CARTPOLE_COST, 4, 1)?,
         lo: vec![-10.0],
         hi: vec![10.0],
@@ -535,7 +559,7 @@ pub fn run(opts: &BenchOptions) -> Result<BenchReport, BenchError> {
     let threads = opts.threads.max(1);
     let mut roofline = Vec::new();
     let mut planners = Vec::new();
-    for task in tasks()? {
+    for task in tasks(opts.ensemble)? {
         let mut row_counts = Vec::new();
         for (cfg, _) in &task.planners {
             if let PlannerConfig::RandomShooting { samples, .. } = cfg {
@@ -599,7 +623,7 @@ pub fn run(opts: &BenchOptions) -> Result<BenchReport, BenchError> {
             let times = &t.times;
             let median = quantile(times, 0.5);
             let mean = times.iter().sum::<f64>() / times.len() as f64;
-            let flops = flops_per_plan(&cfg, &task.layers);
+            let flops = flops_per_plan(&cfg, &task.layers) * task.model.members().len() as f64;
             let gflops = flops / (median * 1e-3) / 1e9;
             // Each chunk's rate over the roofline measured around it; the median chunk.
             let mut fractions: Vec<f64> = t
@@ -649,6 +673,7 @@ pub fn run(opts: &BenchOptions) -> Result<BenchReport, BenchError> {
         threads,
         plans: opts.plans,
         warmup: opts.warmup,
+        ensemble: opts.ensemble.max(1),
         roofline,
         planners,
     })
@@ -657,8 +682,15 @@ pub fn run(opts: &BenchOptions) -> Result<BenchReport, BenchError> {
 /// The report as a table.
 pub fn format_table(r: &BenchReport) -> String {
     let mut out = format!(
-        "mbmpc bench: {} thread(s), {} timed plans per planner after {} warm-up plans\n",
-        r.threads, r.plans, r.warmup
+        "mbmpc bench: {} thread(s), {} timed plans per planner after {} warm-up plans{}\n",
+        r.threads,
+        r.plans,
+        r.warmup,
+        if r.ensemble > 1 {
+            format!(", an ensemble of {} models", r.ensemble)
+        } else {
+            String::new()
+        }
     );
     for roof in &r.roofline {
         let shape: Vec<String> = roof.layers.iter().map(|w| w.to_string()).collect();

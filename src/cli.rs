@@ -135,6 +135,10 @@ pub enum Cmd {
         /// Timed plans per planner after the warm-up. Default 200.
         #[arg(long, default_value_t = 200)]
         plans: usize,
+        /// Plan over an ensemble of N models (`[model] ensemble`; the insertion configs
+        /// use 5). Default 1.
+        #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..=16))]
+        ensemble: u64,
     },
     /// Packages the MPC controller or the MuJoCo plant as an FMI Co-Simulation FMU.
     Fmu {
@@ -270,10 +274,12 @@ pub fn main_result(cli: Cli) -> Result<()> {
             json,
             threads,
             plans,
+            ensemble,
         } => {
             let opts = crate::bench::BenchOptions {
                 threads,
                 plans,
+                ensemble: ensemble as usize,
                 ..Default::default()
             };
             crate::bench::main(&opts, json)

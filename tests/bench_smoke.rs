@@ -14,6 +14,7 @@ fn report_covers_every_planner_with_exact_flops() {
         plans: 3,
         warmup: 1,
         only: None,
+        ensemble: 1,
     };
     let r = run(&opts).expect("bench");
     assert_eq!(r.planners.len(), 6);
@@ -38,6 +39,7 @@ fn report_covers_every_planner_with_exact_flops() {
         plans: 4,
         warmup: 1,
         only: Some("insertion/random".into()),
+        ensemble: 1,
     })
     .expect("bench");
     assert_eq!(one.planners.len(), 1);
@@ -76,6 +78,23 @@ fn report_covers_every_planner_with_exact_flops() {
     );
     let table = mbmpc::bench::format_table(&r);
     assert!(table.contains("random_shooting") && table.contains("roofline"));
+
+    // Over an ensemble, each plan scores its candidates under every member.
+    let two = run(&BenchOptions {
+        threads: 1,
+        plans: 2,
+        warmup: 1,
+        only: Some("insertion/cem".into()),
+        ensemble: 2,
+    })
+    .expect("bench");
+    assert_eq!(two.planners.len(), 1);
+    assert_eq!(
+        two.planners[0].flops_per_plan,
+        2.0 * 9088.0 * (4.0 * 200.0 + 1.0) * 10.0
+    );
+    assert!(two.planners[0].median_ms > 0.0);
+    assert!(mbmpc::bench::format_table(&two).contains("an ensemble of 2 models"));
 }
 
 #[test]
