@@ -77,3 +77,26 @@ fn noise_correlation_out_of_range_is_a_config_error() {
         );
     }
 }
+
+/// A bad ensemble size or spread weight names the file and the key.
+#[test]
+fn bad_ensemble_settings_are_config_errors() {
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    let file = root.join("configs/insertion-cem.toml");
+    for (set, key) in [
+        ("model.ensemble=0", "model.ensemble"),
+        ("model.ensemble=17", "model.ensemble"),
+        ("model.ensemble_spread=-1.0", "model.ensemble_spread"),
+    ] {
+        let err = config::load(&file, &[set.to_string()])
+            .err()
+            .unwrap_or_else(|| panic!("{set} accepted"));
+        let text = err.to_string();
+        assert!(
+            text.contains(key) && text.contains("insertion-cem.toml"),
+            "{set}: {text}"
+        );
+    }
+    let ok = config::load(&file, &["model.ensemble=3".to_string()]).expect("3 members");
+    assert_eq!(ok.config.model.ensemble, 3);
+}
