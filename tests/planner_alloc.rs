@@ -9,7 +9,7 @@ use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use mbmpc::cost::{Cost, CostConfig};
-use mbmpc::model::{DynamicsModel, Mlp, Normalizer, WeightInit};
+use mbmpc::model::{Dynamics, DynamicsModel, Ensemble, Mlp, Normalizer, WeightInit};
 use mbmpc::planner::{build, PerDim, PlannerConfig};
 use rand::SeedableRng;
 use rand_pcg::Pcg64Mcg;
@@ -112,20 +112,38 @@ fn plan_allocates_only_its_result() {
     for cfg in &mut two {
         cfg.set_threads(2);
     }
-    for cfg in cfgs.iter().chain(&two) {
-        let mut p = build(cfg, &[-1.0; 7], &[1.0; 7], 0).expect("build");
-        p.plan(&model, &cost, &x0).expect("first plan");
-        for _ in 0..3 {
-            let before = ALLOCS.load(Ordering::Relaxed);
-            let plan = p.plan(&model, &cost, &x0).expect("plan");
-            let n = ALLOCS.load(Ordering::Relaxed) - before;
-            assert!(plan.action.len() == 7);
-            assert!(
-                n <= 1,
-                "{} ({} threads): {n} allocations in one plan",
-                cfg.kind_name(),
-                cfg.threads()
-            );
+    // And over an ensemble of three members.
+    let members = (0..3)
+        .map(|_| {
+            let mlp = Mlp::init(&[39, 64, 32], WeightInit::GlorotUniform, &mut rng);
+            DynamicsModel::new(
+                32,
+                7,
+                Normalizer::identity(39),
+                model.output_norm.clone(),
+                mlp,
+            )
+            .expect("member")
+        })
+        .collect();
+    let ensemble = Ensemble::new(members).expect("ensemble");
+    let models: [(&str, &dyn Dynamics); 2] = [("one model", &model), ("ensemble", &ensemble)];
+    for (what, m) in models {
+        for cfg in cfgs.iter().chain(&two) {
+            let mut p = build(cfg, &[-1.0; 7], &[1.0; 7], 0).expect("build");
+            p.plan(m, &cost, &x0).expect("first plan");
+            for _ in 0..3 {
+                let before = ALLOCS.load(Ordering::Relaxed);
+                let plan = p.plan(m, &cost, &x0).expect("plan");
+                let n = ALLOCS.load(Ordering::Relaxed) - before;
+                assert!(plan.action.len() == 7);
+                assert!(
+                    n <= 1,
+                    "{} ({} threads, {what}): {n} allocations in one plan",
+                    cfg.kind_name(),
+                    cfg.threads()
+                );
+            }
         }
     }
 }

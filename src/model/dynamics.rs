@@ -43,11 +43,20 @@ pub trait Dynamics: Sync {
     fn mlp_step(&self) -> Option<MlpStep<'_>> {
         None
     }
-    /// The parts of every member when the model is an ensemble of learned MLP steps
+    /// How many learned MLP members the model has: several for an ensemble
     /// ([`Ensemble`]), so that a planner can score each candidate under every member and
-    /// average; by default the one [`Dynamics::mlp_step`], if any.
-    fn mlp_members(&self) -> Vec<MlpStep<'_>> {
-        self.mlp_step().into_iter().collect()
+    /// average; by default 1 when [`Dynamics::mlp_step`] is some, else 0.
+    fn mlp_member_count(&self) -> usize {
+        usize::from(self.mlp_step().is_some())
+    }
+    /// Member `i`'s parts (`i` < [`Dynamics::mlp_member_count`]); by default member 0 is
+    /// [`Dynamics::mlp_step`].
+    fn mlp_member(&self, i: usize) -> Option<MlpStep<'_>> {
+        if i == 0 {
+            self.mlp_step()
+        } else {
+            None
+        }
     }
     /// For an ensemble, the weight of the members' spread (standard deviation) of a
     /// candidate's cost added to their mean; 0 (risk-neutral) by default.
@@ -405,7 +414,7 @@ impl Dynamics for DynamicsModel {
 /// An ensemble of learned models of the same task, trained on the same data from
 /// different seeds (`[model] ensemble = N`). Its [`Dynamics::step`] is the members' mean
 /// prediction; the planners instead score every candidate under each member and average
-/// the costs ([`Dynamics::mlp_members`]), so a plan is good under every member, not under
+/// the costs ([`Dynamics::mlp_member`]), so a plan is good under every member, not under
 /// one member's error (Chua et al., PETS, 2018). One member behaves exactly as that
 /// member.
 #[derive(Clone, Debug, PartialEq)]
@@ -541,8 +550,12 @@ impl Dynamics for Ensemble {
         }
     }
 
-    fn mlp_members(&self) -> Vec<MlpStep<'_>> {
-        self.members.iter().filter_map(|d| d.mlp_step()).collect()
+    fn mlp_member_count(&self) -> usize {
+        self.members.len()
+    }
+
+    fn mlp_member(&self, i: usize) -> Option<MlpStep<'_>> {
+        self.members.get(i).and_then(|d| d.mlp_step())
     }
 
     fn ensemble_spread(&self) -> f32 {

@@ -30,7 +30,7 @@ pub(crate) struct Folded {
 }
 
 /// The folded members of the model a planner plans over: one for a learned model, N
-/// for an ensemble ([`Dynamics::mlp_members`]); reused across plans.
+/// for an ensemble ([`Dynamics::mlp_member`]); reused across plans.
 #[derive(Debug, Default)]
 pub(crate) struct FoldedSet {
     nets: Vec<Folded>,
@@ -57,16 +57,19 @@ impl FoldedSet {
         model: &'a dyn Dynamics,
         transposed: bool,
     ) -> StepModel<'a> {
-        let members = model.mlp_members();
-        if members.is_empty() {
+        let members = model.mlp_member_count();
+        if members == 0 {
             return StepModel::Generic(model);
         }
-        self.nets.truncate(members.len());
-        while self.nets.len() < members.len() {
+        self.nets.truncate(members);
+        while self.nets.len() < members {
             self.nets.push(Folded::default());
         }
-        for (net, step) in self.nets.iter_mut().zip(&members) {
-            if !net.fold(step, model.state_dim()) {
+        for (i, net) in self.nets.iter_mut().enumerate() {
+            let Some(step) = model.mlp_member(i) else {
+                return StepModel::Generic(model);
+            };
+            if !net.fold(&step, model.state_dim()) {
                 return StepModel::Generic(model);
             }
             if transposed {
