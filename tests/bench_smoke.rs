@@ -13,8 +13,7 @@ fn report_covers_every_planner_with_exact_flops() {
         threads: 2,
         plans: 3,
         warmup: 1,
-        only: None,
-        ensemble: 1,
+        ..BenchOptions::default()
     };
     let r = run(&opts).expect("bench");
     assert_eq!(r.planners.len(), 6);
@@ -39,7 +38,7 @@ fn report_covers_every_planner_with_exact_flops() {
         plans: 4,
         warmup: 1,
         only: Some("insertion/random".into()),
-        ensemble: 1,
+        ..BenchOptions::default()
     })
     .expect("bench");
     assert_eq!(one.planners.len(), 1);

@@ -7,7 +7,7 @@
 //! unconstrained and relies on the input penalty; projection keeps the same update inside
 //! the bounds).
 
-use super::rollout::{FoldedSet, StepModel, VjpScratch};
+use super::rollout::{FoldedSet, Member, StepModel, VjpScratch};
 use super::{check_dims, Bounds, Dynamics, Fallback, Plan, PlanError, Planner};
 use crate::cost::Cost;
 use crate::model::Workspace;
@@ -124,22 +124,16 @@ impl GradientDescent {
         Ok(v)
     }
 
-    /// V(us) from x0: for an ensemble, the mean over its members.
+    /// V(us) from x0: the mean over the model's members (one unless an ensemble).
     fn forward(&mut self, model: StepModel<'_>, cost: &Cost, x0: &[f32], us: &[f32]) -> f32 {
-        match model {
-            StepModel::Ensemble(set) => {
-                let nets = set.nets();
-                let mut v = 0.0;
-                for net in nets {
-                    v += self.forward_one(StepModel::Folded(net), cost, x0, us);
-                }
-                v / nets.len() as f32
-            }
-            _ => self.forward_one(model, cost, x0, us),
+        let mut v = 0.0;
+        for one in model.members() {
+            v += self.forward_one(one, cost, x0, us);
         }
+        v / model.len() as f32
     }
 
-    fn forward_one(&mut self, model: StepModel<'_>, cost: &Cost, x0: &[f32], us: &[f32]) -> f32 {
+    fn forward_one(&mut self, model: Member<'_>, cost: &Cost, x0: &[f32], us: &[f32]) -> f32 {
         let (s, m) = (x0.len(), self.bounds.dim());
         self.xs.resize((self.horizon + 1) * s, 0.0);
         self.xs[..s].copy_from_slice(x0);
@@ -149,12 +143,10 @@ impl GradientDescent {
             let u = &us[t * m..(t + 1) * m];
             let (x, x_next) = (&done[t * s..], &mut rest[..s]);
             match model {
-                StepModel::Folded(f) => {
+                Member::Folded(f) => {
                     f.step_rows(x, u, 1, x_next, &mut self.hidden[t], &mut self.join)
                 }
-                StepModel::Generic(model) => model.step(x, u, 1, x_next, &mut self.ws[t]),
-                // forward() passes the members one at a time.
-                StepModel::Ensemble(_) => {}
+                Member::Generic(model) => model.step(x, u, 1, x_next, &mut self.ws[t]),
             }
             cost.stage_batch(&rest[..s], u, 1, &mut self.stage);
             v += self.stage[0];
@@ -162,7 +154,7 @@ impl GradientDescent {
         v
     }
 
-    /// V(us) and dV/dus into `grad`: for an ensemble, the means over its members.
+    /// V(us) and dV/dus into `grad`: the means over the model's members.
     fn backprop(
         &mut self,
         model: StepModel<'_>,
@@ -171,22 +163,18 @@ impl GradientDescent {
         us: &[f32],
         grad: &mut [f32],
     ) -> f32 {
-        let StepModel::Ensemble(set) = model else {
-            return self.backprop_one(model, cost, x0, us, grad);
-        };
-        let nets = set.nets();
         let mut member = std::mem::take(&mut self.member_grad);
         member.resize(grad.len(), 0.0);
         grad.fill(0.0);
         let mut v = 0.0;
-        for net in nets {
-            v += self.backprop_one(StepModel::Folded(net), cost, x0, us, &mut member);
+        for one in model.members() {
+            v += self.backprop_one(one, cost, x0, us, &mut member);
             for (g, d) in grad.iter_mut().zip(&member) {
                 *g += d;
             }
         }
         self.member_grad = member;
-        let k = nets.len() as f32;
+        let k = model.len() as f32;
         for g in grad.iter_mut() {
             *g /= k;
         }
@@ -195,7 +183,7 @@ impl GradientDescent {
 
     fn backprop_one(
         &mut self,
-        model: StepModel<'_>,
+        model: Member<'_>,
         cost: &Cost,
         x0: &[f32],
         us: &[f32],
@@ -217,14 +205,14 @@ impl GradientDescent {
             }
             let x = &self.xs[t * s..(t + 1) * s];
             match model {
-                StepModel::Folded(f) => f.vjp(
+                Member::Folded(f) => f.vjp(
                     &self.hidden[t],
                     &self.lambda,
                     &mut self.gx,
                     &mut self.gu,
                     &mut self.vjp,
                 ),
-                StepModel::Generic(model) => model.vjp(
+                Member::Generic(model) => model.vjp(
                     x,
                     u,
                     1,
@@ -233,8 +221,6 @@ impl GradientDescent {
                     &mut self.gu,
                     &mut self.ws[t],
                 ),
-                // backprop() passes the members one at a time.
-                StepModel::Ensemble(_) => {}
             }
             for d in 0..m {
                 grad[t * m + d] = self.gu[d] + self.cgu[d];

@@ -39,14 +39,10 @@ pub(crate) struct FoldedSet {
 }
 
 impl FoldedSet {
-    /// The folded members.
-    pub(crate) fn nets(&self) -> &[Folded] {
-        &self.nets
-    }
-
-    /// Folds every member of `model` (see [`Folded::load`]): [`StepModel::Folded`] for one,
-    /// [`StepModel::Ensemble`] for several, [`StepModel::Generic`] when the model is no
-    /// learned MLP or a folded value is not finite.
+    /// Folds the normalisations of every member of `model` into this copy of its weights
+    /// ([`StepModel::Folded`]: one member for a learned model, several for an ensemble);
+    /// [`StepModel::Generic`] when the model is no learned MLP or a folded value is not
+    /// finite. Allocates only when the model's shapes change.
     pub(crate) fn load<'a>(&'a mut self, model: &'a dyn Dynamics) -> StepModel<'a> {
         self.load_with(model, false)
     }
@@ -77,24 +73,49 @@ impl FoldedSet {
             }
         }
         self.spread = model.ensemble_spread();
-        match self.nets.as_slice() {
-            [one] => StepModel::Folded(one),
-            _ => StepModel::Ensemble(self),
-        }
+        StepModel::Folded(self)
     }
 }
 
-/// The model a rollout steps: the folded MLP, an ensemble of them, or any [`Dynamics`].
+/// The model a planner plans over: the folded members of a learned model (one) or of an
+/// ensemble (several), or any [`Dynamics`]. A candidate's cost is the mean of its costs
+/// under the members, plus the spread weight times their standard deviation.
 #[derive(Clone, Copy)]
 pub(crate) enum StepModel<'a> {
-    /// The learned model, normalisations folded into the weights.
-    Folded(&'a Folded),
-    /// An ensemble of learned models (at least two), each folded: a candidate's cost is
-    /// the mean of its costs under each member, plus the spread weight times their
-    /// standard deviation.
-    Ensemble(&'a FoldedSet),
+    /// The learned model's members, normalisations folded into the weights.
+    Folded(&'a FoldedSet),
     /// Any model, through [`Dynamics::step`].
     Generic(&'a dyn Dynamics),
+}
+
+/// One member of a [`StepModel`].
+#[derive(Clone, Copy)]
+pub(crate) enum Member<'a> {
+    /// A folded learned MLP.
+    Folded(&'a Folded),
+    /// Any model, through [`Dynamics::step`].
+    Generic(&'a dyn Dynamics),
+}
+
+impl<'a> StepModel<'a> {
+    /// The number of members (1 for [`StepModel::Generic`]).
+    pub(crate) fn len(&self) -> usize {
+        match self {
+            StepModel::Folded(set) => set.nets.len(),
+            StepModel::Generic(_) => 1,
+        }
+    }
+
+    /// The members, one at a time.
+    pub(crate) fn members(self) -> impl Iterator<Item = Member<'a>> {
+        let (nets, generic): (&[Folded], _) = match self {
+            StepModel::Folded(set) => (&set.nets, None),
+            StepModel::Generic(model) => (&[], Some(model)),
+        };
+        nets.iter()
+            .map(Member::Folded)
+            .chain(generic.map(Member::Generic))
+    }
 }
 
 impl Folded {
@@ -197,45 +218,56 @@ impl StepModel<'_> {
         costs: &mut [f32],
         sc: &mut Scratch,
     ) {
-        let one = match self {
-            StepModel::Folded(f) => Ok(*f),
-            StepModel::Generic(model) => Err(*model),
-            StepModel::Ensemble(set) => {
-                let mut member = std::mem::take(&mut sc.member);
-                let mut sq = std::mem::take(&mut sc.member_sq);
-                fit(&mut member, n);
-                sq.clear();
-                sq.resize(n, 0.0);
-                costs[..n].fill(0.0);
-                for net in &set.nets {
-                    rollout(Ok(net), cost, x0, seqs, n, horizon, m, &mut member, sc);
-                    for ((c, q), v) in costs[..n].iter_mut().zip(&mut sq).zip(&member[..n]) {
-                        *c += v;
-                        *q += v * v;
-                    }
-                }
-                let k = set.nets.len() as f32;
-                for (c, q) in costs[..n].iter_mut().zip(&sq) {
-                    let mean = *c / k;
-                    *c = if set.spread == 0.0 {
-                        mean
-                    } else {
-                        mean + set.spread * (q / k - mean * mean).max(0.0).sqrt()
-                    };
-                }
-                sc.member = member;
-                sc.member_sq = sq;
-                return;
+        let k = self.len();
+        if k == 1 {
+            if let Some(one) = self.members().next() {
+                rollout(one, cost, x0, seqs, n, horizon, m, costs, sc);
             }
+            return;
+        }
+        // An ensemble: the mean over the members, plus the spread weight times their
+        // standard deviation when it is not 0.
+        let spread = match self {
+            StepModel::Folded(set) => set.spread,
+            StepModel::Generic(_) => 0.0,
         };
-        rollout(one, cost, x0, seqs, n, horizon, m, costs, sc);
+        let mut member = std::mem::take(&mut sc.member);
+        let mut sq = std::mem::take(&mut sc.member_sq);
+        fit(&mut member, n);
+        costs[..n].fill(0.0);
+        if spread != 0.0 {
+            sq.clear();
+            sq.resize(n, 0.0);
+        }
+        for one in self.members() {
+            rollout(one, cost, x0, seqs, n, horizon, m, &mut member, sc);
+            for (c, v) in costs[..n].iter_mut().zip(&member[..n]) {
+                *c += v;
+            }
+            if spread != 0.0 {
+                for (q, v) in sq.iter_mut().zip(&member[..n]) {
+                    *q += v * v;
+                }
+            }
+        }
+        let k = k as f32;
+        for (j, c) in costs[..n].iter_mut().enumerate() {
+            let mean = *c / k;
+            *c = if spread == 0.0 {
+                mean
+            } else {
+                mean + spread * (sq[j] / k - mean * mean).max(0.0).sqrt()
+            };
+        }
+        sc.member = member;
+        sc.member_sq = sq;
     }
 }
 
-/// [`StepModel::costs`] through one model: the folded MLP (`Ok`) or any other.
+/// [`StepModel::costs`] through one member.
 #[allow(clippy::too_many_arguments)]
 fn rollout(
-    model: Result<&Folded, &dyn Dynamics>,
+    model: Member<'_>,
     cost: &Cost,
     x0: &[f32],
     seqs: &[f32],
@@ -256,8 +288,10 @@ fn rollout(
     for t in 0..horizon {
         let us = &seqs[t * n * m..(t + 1) * n * m];
         match model {
-            Ok(f) => f.step(us, n, sc),
-            Err(model) => model.step(&sc.xs, us, n, &mut sc.x_next[..n * s], &mut sc.ws),
+            Member::Folded(f) => f.step(us, n, sc),
+            Member::Generic(model) => {
+                model.step(&sc.xs, us, n, &mut sc.x_next[..n * s], &mut sc.ws)
+            }
         }
         cost.stage_batch(&sc.x_next[..n * s], us, n, &mut sc.stage);
         for (c, st) in costs.iter_mut().zip(&sc.stage[..n]) {
@@ -440,7 +474,7 @@ mod tests {
             let seqs: Vec<f32> = (0..h * n * m).map(|_| rng.gen_range(-1.0..1.0)).collect();
             let mut folded = FoldedSet::default();
             let fast = folded.load(&dyn_model);
-            assert!(matches!(fast, StepModel::Folded(_)));
+            assert!(matches!(fast, StepModel::Folded(set) if set.nets.len() == 1));
             let (mut got, mut want) = (vec![0.0; n], vec![0.0; n]);
             let mut sc = Scratch::default();
             fast.costs(&cost, &x0, &seqs, n, h, m, &mut got, &mut sc);
@@ -476,9 +510,10 @@ mod tests {
             dyn_model.step(&x, &u, 1, &mut want_next, &mut ws);
             dyn_model.vjp(&x, &u, 1, &g, &mut want_gx, &mut want_gu, &mut ws);
             let mut folded = FoldedSet::default();
-            let StepModel::Folded(f) = folded.load_with(&dyn_model, true) else {
+            let StepModel::Folded(set) = folded.load_with(&dyn_model, true) else {
                 panic!("not folded");
             };
+            let f = &set.nets[0];
             let (mut hidden, mut join, mut sc) = (Vec::new(), Vec::new(), VjpScratch::default());
             let (mut next, mut gx, mut gu) = (vec![0.0; s], vec![0.0; s], vec![0.0; m]);
             f.step_rows(&x, &u, 1, &mut next, &mut hidden, &mut join);
@@ -535,7 +570,7 @@ mod tests {
                 .with_spread(spread);
             let mut set = FoldedSet::default();
             let fast = set.load(&ensemble);
-            assert!(matches!(fast, StepModel::Ensemble(_)));
+            assert!(matches!(fast, StepModel::Folded(set) if set.nets.len() == 3));
             let mut got = vec![0.0; n];
             fast.costs(&cost, &x0, &seqs, n, h, m, &mut got, &mut sc);
             for (j, g) in got.iter().enumerate() {
