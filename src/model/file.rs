@@ -170,7 +170,6 @@ fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), ModelError> {
     result.map_err(io)
 }
 
-/// Reads a model file and checks it (format, version, shapes, finite values).
 /// The file of ensemble member `i` of the model in `path`: `path` itself for member 0,
 /// `<stem>.m<i>.json` beside it for the others (`models/model-007.m2.json`).
 pub fn member_path(path: &Path, i: usize) -> std::path::PathBuf {
@@ -193,6 +192,7 @@ pub fn load_ensemble(path: &Path, members: usize) -> Result<crate::model::Ensemb
     crate::model::Ensemble::new(models)
 }
 
+/// Reads a model file and checks it (format, version, shapes, finite values).
 pub fn load(path: &Path) -> Result<DynamicsModel, ModelError> {
     load_with_meta(path).map(|(m, _)| m)
 }
