@@ -2,26 +2,28 @@
 //! 4.6 and 4.8, one step ahead and open loop over the planning horizon.
 
 use crate::dataset::Row;
-use crate::model::{DynamicsModel, Workspace};
+use crate::model::{Dynamics, Workspace};
 
-/// Mean squared prediction error of `model` on the rows of `iteration`:
+/// Mean squared prediction error of `model` (a learned model, or an ensemble's mean
+/// prediction) on the rows of `iteration`:
 /// (one step ahead, open loop over `horizon` steps). Open loop: from each step k of an
 /// episode with k + horizon steps after it, the model is rolled out with the logged
 /// actions and compared with the logged state `horizon` steps later. NaN where there
 /// is nothing to compare.
 pub fn prediction_errors(
-    model: &DynamicsModel,
+    model: &dyn Dynamics,
     rows: &[Row],
     iteration: i32,
     horizon: usize,
 ) -> (f64, f64) {
-    let n = model.state_dim();
+    let (n, m) = (model.state_dim(), model.action_dim());
     let mut ws = Workspace::new();
     let mut next = vec![0f32; n];
     let mut step = |x: &[f32], u: &[f32], out: &mut Vec<f32>| -> bool {
-        if model.predict_batch(x, u, 1, &mut next, &mut ws).is_err() {
+        if x.len() != n || u.len() != m {
             return false;
         }
+        model.step(x, u, 1, &mut next, &mut ws);
         out.clear();
         out.extend_from_slice(&next);
         true

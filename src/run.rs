@@ -874,8 +874,8 @@ fn run_loop(
         sum.compute_ms_std = std / 1000.0;
         let rows = dataset::read_rows(&s.dir.join("dataset.csv"), n, m)?;
         sum.dataset_rows = rows.len();
-        // The prediction errors are member 0's (the model file itself).
-        let model = crate::model::file::load(&model_path(&s.dir, it))?;
+        // The prediction errors of the model the planner used: an ensemble's mean.
+        let model = crate::model::file::load_ensemble(&model_path(&s.dir, it), cfg.model.ensemble)?;
         let (e1, eh) = crate::evaluate::prediction_errors(&model, &rows, it, cfg.planner.horizon());
         sum.prediction_error = e1;
         sum.prediction_error_horizon = eh;
