@@ -50,6 +50,10 @@ pub enum Cmd {
         /// Iteration the model is for (metadata and seed). Default 1.
         #[arg(long, default_value_t = 1)]
         iteration: i32,
+        /// Episode of the iteration the model is for (its seed; `[experiment] refit =
+        /// "episode"`). Default 0: the iteration's model.
+        #[arg(long, default_value_t = 0)]
+        episode: i32,
         /// Start from this model's weights instead of random ones (`[model] warm_start`;
         /// re-expressed for the new data's normalisation).
         #[arg(long, value_name = "MODEL")]
@@ -194,6 +198,7 @@ pub fn main_result(cli: Cli) -> Result<()> {
             data,
             out,
             iteration,
+            episode,
             init,
             no_publish,
             sets,
@@ -202,6 +207,7 @@ pub fn main_result(cli: Cli) -> Result<()> {
             &data,
             &out,
             iteration,
+            episode,
             init.as_deref(),
             !no_publish,
         ),

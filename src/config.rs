@@ -130,10 +130,32 @@ pub struct ExperimentConfig {
     /// (the "limited range" of Algorithm 1 line 10). Default 0.5.
     #[serde(default = "default_explore_range")]
     pub explore_range: f64,
+    /// When the model is refitted: after every iteration's episodes (the thesis'
+    /// Algorithm 1, the default) or after every episode. Default `iteration`.
+    #[serde(default)]
+    pub refit: Refit,
 }
 
 fn default_explore_range() -> f64 {
     0.5
+}
+
+/// When `mbmpc run` refits the model ([`ExperimentConfig::refit`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Refit {
+    /// Once per iteration, before its episodes (thesis Algorithm 1): every episode of an
+    /// iteration plans over the same model, trained on the `model.window_iterations`
+    /// most recent iterations.
+    #[default]
+    Iteration,
+    /// Before every episode: the same data, each model trained on the episodes run so
+    /// far within a window of `model.window_iterations` iterations' worth of episodes
+    /// that slides by one episode (the initial data counting as one iteration), warm
+    /// started from the model before it. At an iteration's first episode the window is
+    /// the per-iteration one. Models: `models/model-<it>.json` for the first episode,
+    /// `models/model-<it>-e<e>.json` for episode e.
+    Episode,
 }
 
 /// How the plant advances.

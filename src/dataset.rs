@@ -219,6 +219,32 @@ pub fn read_rows(
 }
 
 /// Rows as the model's training set (f32). Rows with non-finite values are skipped.
+/// The rows of the `iterations` × `per_iteration` most recent episodes, in their order:
+/// the training window when the model is refitted after every episode
+/// ([`crate::config::Refit::Episode`]). An episode's position is
+/// `iteration × per_iteration + episode`; the initial data (iteration 0) sits wholly at
+/// position `per_iteration − 1`, so it counts as one iteration, as in the per-iteration
+/// window. The window ends at the newest position present, so at an iteration's first
+/// episode it holds exactly the `iterations` most recent iterations.
+pub fn episode_window(rows: &[Row], iterations: usize, per_iteration: usize) -> Vec<Row> {
+    let e = per_iteration.max(1) as i64;
+    let position = |r: &Row| {
+        if r.iteration <= 0 {
+            e - 1
+        } else {
+            r.iteration as i64 * e + r.episode as i64
+        }
+    };
+    let Some(newest) = rows.iter().map(position).max() else {
+        return Vec::new();
+    };
+    let span = iterations as i64 * e;
+    rows.iter()
+        .filter(|r| position(r) > newest - span)
+        .cloned()
+        .collect()
+}
+
 pub fn to_transitions(rows: &[Row], state_dim: usize, action_dim: usize) -> Transitions {
     let mut t = Transitions::new(state_dim, action_dim);
     for r in rows {
@@ -272,5 +298,50 @@ mod tests {
             DatasetWriter::open(&path, &other),
             Err(DatasetError::Header { .. })
         ));
+    }
+
+    /// (iteration, episode) pairs of the rows `episode_window` keeps.
+    fn kept(rows: &[Row], iterations: usize, per_iteration: usize) -> Vec<(i32, i32)> {
+        let mut v: Vec<(i32, i32)> = episode_window(rows, iterations, per_iteration)
+            .iter()
+            .map(|r| (r.iteration, r.episode))
+            .collect();
+        v.dedup();
+        v
+    }
+
+    #[test]
+    fn the_episode_window_slides_by_one_episode() {
+        let row = |iteration, episode| Row {
+            iteration,
+            episode,
+            step: 0,
+            x: vec![0.0],
+            u: vec![0.0],
+            x_next: vec![0.0],
+        };
+        // Initial data (iteration 0, 15 episodes), then iterations 1..=3 of 2 episodes
+        // and the first episode of iteration 4.
+        let mut rows: Vec<Row> = (0..15).map(|e| row(0, e)).collect();
+        for it in 1..=3 {
+            rows.extend((0..2).map(|e| row(it, e)));
+        }
+        rows.push(row(4, 0));
+        // Two iterations' worth (4 episodes) ending at (4, 0).
+        assert_eq!(kept(&rows, 2, 2), vec![(2, 1), (3, 0), (3, 1), (4, 0)]);
+        // Up to the end of iteration 3 (an iteration's first refit): exactly iterations
+        // 2 and 3, as the per-iteration window.
+        assert_eq!(
+            kept(&rows[..rows.len() - 1], 2, 2),
+            vec![(2, 0), (2, 1), (3, 0), (3, 1)]
+        );
+        // The initial data counts as one whole iteration (at the position of its last
+        // episode): in the window of three iterations' worth ending at (3, 0), out of
+        // it one episode later.
+        let initial = |k: &[(i32, i32)]| k.iter().filter(|p| p.0 == 0).count();
+        assert_eq!(initial(&kept(&rows[..rows.len() - 2], 3, 2)), 15);
+        assert_eq!(initial(&kept(&rows[..rows.len() - 1], 3, 2)), 0);
+        assert_eq!(kept(&rows, 3, 2).first(), Some(&(1, 1)));
+        assert!(episode_window(&[], 5, 5).is_empty());
     }
 }

@@ -24,7 +24,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, bail, Context, Result};
 
-use crate::config::{self, Config, PolicyKind};
+use crate::config::{self, Config, PolicyKind, Refit};
 use crate::dataset;
 use crate::lcm::transport::{escape_channel, Inbox, Lcm, RawMessage};
 use crate::msg::{
@@ -150,7 +150,9 @@ pub fn spawn_role(name: &str, args: &[String], log: &Path, lcm_url: &str) -> Res
     })
 }
 
-/// Per-iteration summary (one row of iterations.csv).
+/// Per-iteration summary (one row of iterations.csv). With `[experiment] refit =
+/// "episode"` the prediction errors, losses and samples are those of the iteration's first
+/// model (`model-<it>.json`) and `train_seconds` is the sum over all its refits.
 #[derive(Debug, Clone, Default)]
 pub struct IterationSummary {
     pub iteration: i32,
@@ -222,8 +224,18 @@ fn append_line(path: &Path, header: &str, line: &str) -> Result<()> {
 
 /// The model file trained for `iteration` in run directory `dir`.
 fn model_path(dir: &Path, iteration: i32) -> PathBuf {
-    dir.join("models")
-        .join(format!("model-{iteration:03}.json"))
+    episode_model_path(dir, iteration, 0)
+}
+
+/// The model for episode `episode` of an iteration: the iteration's model for episode 0,
+/// `model-<it>-e<e>.json` for the others (`[experiment] refit = "episode"`).
+fn episode_model_path(dir: &Path, iteration: i32, episode: i32) -> PathBuf {
+    let name = if episode > 0 {
+        format!("model-{iteration:03}-e{episode}.json")
+    } else {
+        format!("model-{iteration:03}.json")
+    };
+    dir.join("models").join(name)
 }
 
 /// The runner's view of the children and the bus.
@@ -402,8 +414,8 @@ impl Session {
     }
 
     /// Trains the iteration's model in a child and waits until the controller loaded it.
-    fn train(&mut self, iteration: i32) -> Result<(f64, f64, i64, f64)> {
-        let model = model_path(&self.dir, iteration);
+    fn train(&mut self, iteration: i32, episode: i32) -> Result<(f64, f64, i64, f64)> {
+        let model = episode_model_path(&self.dir, iteration, episode);
         let cfg = self.dir.join("config.toml");
         let mut args = vec![
             "train".to_string(),
@@ -414,9 +426,19 @@ impl Session {
             model.display().to_string(),
             "--iteration".into(),
             iteration.to_string(),
+            "--episode".into(),
+            episode.to_string(),
         ];
-        // Warm start from the previous iteration's model (the first trains from scratch).
-        let previous = model_path(&self.dir, iteration - 1);
+        // Warm start from the model before this one (the first trains from scratch): the
+        // previous iteration's, or with refits per episode the previous episode's.
+        let previous = match self.config.experiment.refit {
+            Refit::Iteration => model_path(&self.dir, iteration - 1),
+            Refit::Episode if episode > 0 => episode_model_path(&self.dir, iteration, episode - 1),
+            Refit::Episode => {
+                let last = self.config.experiment.episodes as i32 - 1;
+                episode_model_path(&self.dir, iteration - 1, last)
+            }
+        };
         if self.config.model.warm_start && previous.is_file() {
             args.push("--init".into());
             args.push(previous.display().to_string());
@@ -637,6 +659,9 @@ pub fn prepare_resume(dir: &Path, cfg: &Config) -> Result<ResumePoint> {
                 || name
                     .strip_prefix("model-")
                     .and_then(|n| n.strip_suffix(".json"))
+                    // model-007.json, its members model-007.m2.json, and the
+                    // per-episode models model-007-e3.json (and their members).
+                    .and_then(|n| n.split(['.', '-']).next())
                     .and_then(|n| n.parse::<i32>().ok())
                     .is_some_and(|k| k > last);
             if stale {
@@ -844,7 +869,7 @@ fn run_loop(
     let m = cfg.action_dim();
     for it in point.last_iteration + 1..=cfg.experiment.iterations as i32 {
         s.progress.training(it);
-        let (train_loss, val_loss, train_samples, train_seconds) = s.train(it)?;
+        let (train_loss, val_loss, train_samples, train_seconds) = s.train(it, 0)?;
         s.compute_us.clear();
         let mut sum = IterationSummary {
             iteration: it,
@@ -855,6 +880,11 @@ fn run_loop(
             ..Default::default()
         };
         for e in 0..cfg.experiment.episodes {
+            if e > 0 && cfg.experiment.refit == Refit::Episode {
+                s.progress.training(it);
+                let (.., seconds) = s.train(it, e as i32)?;
+                sum.train_seconds += seconds;
+            }
             s.progress.episode_start(it, e, cfg.task.steps);
             let r = s.episode(it, e as i32, PolicyKind::Mpc, cfg.task.steps)?;
             sum.episodes += 1;

@@ -5,16 +5,17 @@ use std::path::Path;
 
 use anyhow::{Context, Result};
 
-use crate::config::Config;
+use crate::config::{Config, Refit};
 use crate::dataset;
 use crate::model::train::{train_from, TrainReport};
 use crate::msg::model_update_t;
 use crate::seeds::{episode_seed, stream_seed, Stream};
 
-/// The training seed of an iteration.
-pub fn train_seed(config: &Config, iteration: i32) -> u64 {
+/// The training seed of the model for episode `episode` of an iteration (0: the
+/// iteration's model; others only with `[experiment] refit = "episode"`).
+pub fn train_seed(config: &Config, iteration: i32, episode: i32) -> u64 {
     stream_seed(
-        episode_seed(config.experiment.seed, iteration, -1),
+        episode_seed(config.experiment.seed, iteration, -1 - episode.max(0)),
         Stream::Train,
     )
 }
@@ -31,20 +32,29 @@ fn member_seed(seed: u64, i: usize) -> u64 {
     }
 }
 
-/// Trains on `data` (windowed to the config's most recent iterations), writes `out`.
-/// With `init`, training starts from that model file's weights. Returns the report and
-/// the file's sha256.
+/// Trains on `data` (windowed to the config's most recent iterations, or with
+/// `[experiment] refit = "episode"` to as many iterations' worth of the most recent
+/// episodes), writes `out`. `episode` is the episode of `iteration` the model is for
+/// (its seed). With `init`, training starts from that model file's weights. Returns the
+/// report and the file's sha256.
 pub fn train_to_file(
     config: &Config,
     data: &Path,
     out: &Path,
     iteration: i32,
+    episode: i32,
     init: Option<&Path>,
 ) -> Result<(TrainReport, String)> {
     let n = config.state_dim();
     let m = config.action_dim();
-    let rows = dataset::read_rows(data, n, m)?;
-    // train() keeps only the configured window of recent iterations.
+    let mut rows = dataset::read_rows(data, n, m)?;
+    // train() keeps only the configured window of recent iterations; the per-episode
+    // window is cut here instead.
+    let mut train_cfg = config.model.clone();
+    if let (Refit::Episode, Some(w)) = (config.experiment.refit, config.model.window_iterations) {
+        rows = dataset::episode_window(&rows, w, config.experiment.episodes);
+        train_cfg.window_iterations = None;
+    }
     let t = dataset::to_transitions(&rows, n, m);
     if t.is_empty() {
         anyhow::bail!("{}: no usable transitions to train on", data.display());
@@ -52,7 +62,7 @@ pub fn train_to_file(
     if let Some(dir) = out.parent() {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
-    let seed = train_seed(config, iteration);
+    let seed = train_seed(config, iteration, episode);
     let mut first = None;
     // Member 0 is the model file itself; the others are written first, so that when the
     // model file appears every member is in place.
@@ -65,7 +75,7 @@ pub fn train_to_file(
             _ => None,
         };
         let member_seed = member_seed(seed, i);
-        let (model, report) = train_from(&t, &config.model, member_seed, init.as_ref())
+        let (model, report) = train_from(&t, &train_cfg, member_seed, init.as_ref())
             .with_context(|| format!("training on {}", data.display()))?;
         let meta = crate::model::ModelMeta::new(&report, iteration, member_seed, &config.model);
         let path = crate::model::member_path(out, i);
@@ -86,13 +96,19 @@ pub fn run(
     data: &Path,
     out: &Path,
     iteration: i32,
+    episode: i32,
     init: Option<&Path>,
     publish: bool,
 ) -> Result<()> {
-    let (report, hash) = train_to_file(config, data, out, iteration, init)?;
+    let (report, hash) = train_to_file(config, data, out, iteration, episode, init)?;
     let abs = std::fs::canonicalize(out).unwrap_or_else(|_| out.to_path_buf());
+    let which = if episode > 0 {
+        format!("iteration {iteration} episode {episode}")
+    } else {
+        format!("iteration {iteration}")
+    };
     eprintln!(
-        "train: iteration {iteration}: {} samples, train loss {:.3e}, validation loss {:.3e}, {:.1} s -> {}",
+        "train: {which}: {} samples, train loss {:.3e}, validation loss {:.3e}, {:.1} s -> {}",
         report.samples,
         report.train_loss,
         report.val_loss.unwrap_or(f32::NAN),

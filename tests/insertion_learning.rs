@@ -2,9 +2,10 @@
 //! `--set` (5 PD episodes, 8 iterations of 2 episodes, K = 50, 30 epochs) as child
 //! processes on an LCM port of its own. Asserts that the thesis 4.4.1 PD initial policy
 //! does not solve the task, that every episode runs its 100 steps with finite costs, and
-//! that learning happens: in each of the last three iterations, the iteration's model
-//! predicts that iteration's fresh (on-policy, not yet trained on) transitions much
-//! better than the first model, trained on the PD data alone, predicts them.
+//! that learning happens: in each of the last three iterations, the iteration's (first
+//! episode's) model predicts that iteration's fresh (on-policy, not yet trained on)
+//! transitions much better than the first model, trained on the PD data alone, predicts
+//! them.
 
 mod common;
 
@@ -106,6 +107,16 @@ fn insertion_cem_learns_in_a_ci_sized_run() {
     assert!(
         !mbmpc::model::member_path(&path, 5).exists(),
         "a sixth member was written"
+    );
+    // The config refits before every episode: the iteration's second episode planned
+    // over its own model.
+    let second = dir
+        .join("models")
+        .join(format!("model-{ITERATIONS:03}-e1.json"));
+    assert!(
+        second.is_file(),
+        "no per-episode model {}",
+        second.display()
     );
     let first_model = model(1);
     let (mut first, mut current) = (0.0, 0.0);

@@ -23,7 +23,7 @@ const SETS: [&str; 4] = [
     "model.epochs=60",
 ];
 
-fn run_cmd(out: &Path, url: &str) -> Command {
+fn run_cmd(out: &Path, url: &str, extra: &[&str]) -> Command {
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_mbmpc"));
     cmd.arg("run")
         .arg(repo().join("configs/cartpole-smoke.toml"))
@@ -33,7 +33,7 @@ fn run_cmd(out: &Path, url: &str) -> Command {
         .arg("--no-report")
         .arg("--set")
         .arg(format!("lcm.url=\"{url}\""));
-    for s in SETS {
+    for s in SETS.iter().chain(extra) {
         cmd.arg("--set").arg(s);
     }
     cmd
@@ -75,17 +75,37 @@ fn model_without_times(path: &Path) -> serde_json::Value {
 
 #[test]
 fn killed_mid_iteration_then_resumed_equals_uninterrupted() {
+    let names = killed_then_resumed(&[]);
+    assert_eq!(names.len(), 3, "{names:?}");
+}
+
+/// The same with the model refitted before every episode: the resumed run retrains the
+/// unfinished iteration's per-episode models from the same warm-start chain and windows.
+#[test]
+fn refit_per_episode_killed_then_resumed_equals_uninterrupted() {
+    let names = killed_then_resumed(&["experiment.refit=\"episode\""]);
+    // model-<it>.json and model-<it>-e1..e3.json for each of the three iterations.
+    assert_eq!(names.len(), 3 * 4, "{names:?}");
+    assert!(
+        names.contains(&"model-002-e3.json".to_string()),
+        "{names:?}"
+    );
+}
+
+/// Runs the reference and the killed-then-resumed run with `extra` settings, checks that
+/// they wrote the same files, and returns the names in models/.
+fn killed_then_resumed(extra: &[&str]) -> Vec<String> {
     let dir = tempfile::tempdir().unwrap();
     let reference = dir.path().join("reference");
     let resumed = dir.path().join("resumed");
     let url = unique_lcm_url();
 
-    let mut r = ChildGuard::spawn("reference", run_cmd(&reference, &url)).unwrap();
+    let mut r = ChildGuard::spawn("reference", run_cmd(&reference, &url, extra)).unwrap();
     r.expect_success(Duration::from_secs(240))
         .unwrap_or_else(|e| panic!("{e}"));
 
     // The same run, SIGKILLed once an episode of iteration 2 has been reported.
-    let mut k = ChildGuard::spawn("killed", run_cmd(&resumed, &url)).unwrap();
+    let mut k = ChildGuard::spawn("killed", run_cmd(&resumed, &url, extra)).unwrap();
     let episodes = resumed.join("episodes.csv");
     let mid = wait_until(Duration::from_secs(240), || {
         lines(&episodes).iter().any(|l| l.starts_with("2,"))
@@ -146,16 +166,17 @@ fn killed_mid_iteration_then_resumed_equals_uninterrupted() {
         v.sort();
         v
     };
-    assert_eq!(names(&reference), names(&resumed));
-    assert_eq!(names(&resumed).len(), 3);
-    for it in 1..=3 {
-        let f = format!("models/model-{it:03}.json");
+    let models = names(&resumed);
+    assert_eq!(names(&reference), models);
+    for f in &models {
+        let f = format!("models/{f}");
         assert_eq!(
             model_without_times(&reference.join(&f)),
             model_without_times(&resumed.join(&f)),
             "{f}"
         );
     }
+    models
 }
 
 /// A run killed during its initial data starts over: the partial initial episodes are
@@ -165,7 +186,7 @@ fn killed_during_initial_data_starts_over() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("run");
     let url = unique_lcm_url();
-    let mut k = ChildGuard::spawn("killed", run_cmd(&out, &url)).unwrap();
+    let mut k = ChildGuard::spawn("killed", run_cmd(&out, &url, &[])).unwrap();
     let episodes = out.join("episodes.csv");
     let started = wait_until(Duration::from_secs(120), || lines(&episodes).len() > 3);
     assert!(started, "no initial episode\n{}", k.log_report());
