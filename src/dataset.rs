@@ -218,7 +218,6 @@ pub fn read_rows(
     Ok(rows)
 }
 
-/// Rows as the model's training set (f32). Rows with non-finite values are skipped.
 /// The rows of the `iterations` × `per_iteration` most recent episodes, in their order:
 /// the training window when the model is refitted after every episode
 /// ([`crate::config::Refit::Episode`]). An episode's position is
@@ -245,6 +244,7 @@ pub fn episode_window(rows: &[Row], iterations: usize, per_iteration: usize) -> 
         .collect()
 }
 
+/// Rows as the model's training set (f32). Rows with non-finite values are skipped.
 pub fn to_transitions(rows: &[Row], state_dim: usize, action_dim: usize) -> Transitions {
     let mut t = Transitions::new(state_dim, action_dim);
     for r in rows {
