@@ -6,7 +6,9 @@
 //! `ORACLE_CONFIG`, `ORACLE_SAMPLES`, `ORACLE_ITERATIONS`, `ORACLE_STEPS` override the
 //! config file, K, CEM iterations and episode length; `ORACLE_SEED` (default 1) picks the
 //! noisy initial state; `ORACLE_START` (seven comma-separated joint angles) starts from
-//! that arm configuration at rest instead, e.g. a learned controller's stalled state.
+//! that arm configuration at rest instead, e.g. a learned controller's stalled state;
+//! `ORACLE_TRACE=1` prints every step's state and action as `state k: …` / `action k: …`
+//! lines of comma-separated values, to replay the oracle's actions through a learned model.
 
 use std::path::PathBuf;
 use std::sync::Mutex;
@@ -126,12 +128,23 @@ fn oracle_mpc_over_the_true_simulator() {
         real.set_state(&q, &vec![0.0; q.len()])
             .expect("ORACLE_START state");
     }
+    let trace = std::env::var("ORACLE_TRACE").is_ok_and(|v| v == "1");
+    let csv = |v: &[f64]| {
+        v.iter()
+            .map(|x| format!("{x:.6}"))
+            .collect::<Vec<_>>()
+            .join(",")
+    };
     let (mut state_cost, mut input_cost) = (0.0, 0.0);
     for k in 0..steps {
         let x = state_vector(&real.observe());
         let x32: Vec<f32> = x.iter().map(|&v| v as f32).collect();
         let plan = planner.plan(&model, &cost, &x32).expect("plan");
         let u: Vec<f64> = plan.action.iter().map(|&v| f64::from(v)).collect();
+        if trace {
+            eprintln!("state {k}: {}", csv(&x));
+            eprintln!("action {k}: {}", csv(&u));
+        }
         real.step(&u).expect("step");
         let x = state_vector(&real.observe());
         state_cost += cfg.task.eval_cost(&x);
