@@ -227,6 +227,7 @@ fn shooting(horizon: usize, samples: usize) -> PlannerConfig {
         samples,
         range: None,
         threads: 1,
+        warm_start: false,
     }
 }
 

@@ -88,6 +88,7 @@ fn plan_allocates_only_its_result() {
             samples: 2000,
             range: None,
             threads: 1,
+            warm_start: false,
         },
         PlannerConfig::Cem {
             horizon: 10,

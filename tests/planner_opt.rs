@@ -4,7 +4,7 @@
 use mbmpc::cost::{Cost, CostConfig};
 use mbmpc::model::{Dynamics, DynamicsModel, Ensemble, Mlp, Normalizer, WeightInit, Workspace};
 use mbmpc::planner::{
-    build, Bounds, Cem, Fallback, GradientDescent, PerDim, Planner, PlannerConfig,
+    build, Bounds, Cem, Fallback, GradientDescent, PerDim, Planner, PlannerConfig, RandomShooting,
 };
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64Mcg;
@@ -129,6 +129,7 @@ fn configs(horizon: usize) -> Vec<PlannerConfig> {
             samples: 2000,
             range: None,
             threads: 1,
+            warm_start: false,
         },
         PlannerConfig::Cem {
             horizon,
@@ -342,6 +343,80 @@ fn cem_warm_start_shifts_the_mean() {
         a.plan(&model, &c, &[1.0, 0.0]).expect("plan"),
         b.plan(&model, &c, &[1.0, 0.0]).expect("plan")
     );
+}
+
+/// V of `seq` (H × m) from `x0` under `model`, the planners' Σ c(x_{t+1}, u_t).
+fn sequence_cost(model: &Linear, c: &Cost, x0: &[f32], seq: &[f32]) -> f32 {
+    let mut ws = Workspace::new();
+    let mut x = x0.to_vec();
+    let mut v = 0.0;
+    for u in seq.chunks_exact(model.m) {
+        let mut next = vec![0.0; model.s];
+        model.step(&x, u, 1, &mut next, &mut ws);
+        v += c.stage(&next, u);
+        x = next;
+    }
+    v
+}
+
+#[test]
+fn shooting_warm_start_keeps_the_previous_plan_while_it_is_cheapest() {
+    let model = Linear::point_mass(0.1);
+    let c = cost(
+        "[[terms]]\nkind = \"state_quadratic\"\nindices = [0, 1]\nweights = [1.0, 0.1]\n\
+         [[terms]]\nkind = \"action_quadratic\"\nweight = 0.001\n",
+        2,
+        1,
+    );
+    let (h, k) = (8, 30);
+    let shooting = |warm: bool| {
+        RandomShooting::new(
+            Bounds::new(&[-2.0], &[2.0]).expect("bounds"),
+            h,
+            k,
+            None,
+            9,
+            1,
+            warm,
+        )
+        .expect("shooting")
+    };
+    let mut warm = shooting(true);
+    assert!(warm.sequence().is_none());
+    let mut x = vec![1.0f32, 0.0];
+    let mut ws = Workspace::new();
+    let mut kept = 0;
+    for _ in 0..60 {
+        let previous = warm.sequence().map(<[f32]>::to_vec);
+        let plan = warm.plan(&model, &c, &x).expect("plan");
+        let seq = warm
+            .sequence()
+            .expect("a warm planner keeps its sequence")
+            .to_vec();
+        assert_eq!(plan.action[..], seq[..1]);
+        assert!((plan.predicted_cost - sequence_cost(&model, &c, &x, &seq)).abs() < 1e-4);
+        if let Some(prev) = previous {
+            // The previous plan one step on, the safe action (0) appended: the plan is
+            // never worse than it, and is it when nothing fresh was cheaper.
+            let mut shifted = prev[1..].to_vec();
+            shifted.push(0.0);
+            let v_shifted = sequence_cost(&model, &c, &x, &shifted);
+            assert!(plan.predicted_cost <= v_shifted + 1e-5);
+            if seq == shifted {
+                kept += 1;
+            }
+        }
+        let mut next = [0.0; 2];
+        model.step(&x, &plan.action, 1, &mut next, &mut ws);
+        x = next.to_vec();
+    }
+    assert!(kept > 10, "the shifted plan was kept {kept} times of 59");
+    warm.reset();
+    assert!(warm.sequence().is_none());
+    // Without warm start nothing is carried over.
+    let mut cold = shooting(false);
+    cold.plan(&model, &c, &x).expect("plan");
+    assert!(cold.sequence().is_none());
 }
 
 #[test]
@@ -577,7 +652,8 @@ fn planner_config_is_a_tagged_enum() {
             horizon: 10,
             samples: 2000,
             range: None,
-            threads: 1
+            threads: 1,
+            warm_start: false
         }
     ));
     // Unknown keys and kinds are parse errors.

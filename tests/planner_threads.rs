@@ -55,6 +55,7 @@ fn plans_do_not_depend_on_the_thread_count() {
             samples: 700,
             range: None,
             threads: 1,
+            warm_start: false,
         },
         PlannerConfig::Cem {
             horizon: 5,

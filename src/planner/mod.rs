@@ -138,6 +138,11 @@ pub enum PlannerConfig {
         /// plan does not depend on it. Default 1.
         #[serde(default = "default_threads")]
         threads: usize,
+        /// Score the previous call's chosen sequence, shifted one step, beside the K
+        /// fresh ones and keep it while it is the cheapest (a choice beyond the thesis'
+        /// Algorithm 3, like CEM's warm start). Default false.
+        #[serde(default)]
+        warm_start: bool,
     },
     /// Cross-entropy method, Algorithm 4.
     Cem {
@@ -345,6 +350,7 @@ pub fn build(
             samples,
             range,
             threads,
+            warm_start,
         } => Box::new(RandomShooting::new(
             bounds,
             *horizon,
@@ -352,6 +358,7 @@ pub fn build(
             range.as_ref(),
             seed,
             *threads,
+            *warm_start,
         )?),
         PlannerConfig::Cem {
             horizon,

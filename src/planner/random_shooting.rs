@@ -4,6 +4,13 @@
 //!
 //! The sampling, the batched rollout and the threads are [`Population`]'s; this file is
 //! the algorithm: draw K sequences, score them, take the best one's first action.
+//!
+//! Warm start (optional, off by default; a choice beyond the thesis' Algorithm 3, as CEM's
+//! and gradient descent's warm starts are): the previous call's chosen sequence, shifted
+//! one step earlier with the safe action (zero clamped to the bounds) appended, is scored
+//! beside the K fresh ones and kept when it is still the cheapest. A plan found once is
+//! then not lost to the next call's draw, so the executed actions follow one sequence
+//! until a better one turns up instead of jumping between unrelated random ones.
 
 use rand::{RngCore, SeedableRng};
 use rand_pcg::Pcg64Mcg;
@@ -86,12 +93,21 @@ pub struct RandomShooting {
     rng: Pcg64Mcg,
     population: Population,
     folded: FoldedSet,
+    /// Whether the previous plan is carried over (see the module docs).
+    warm_start: bool,
+    /// The previous call's chosen sequence (H × m), valid when `warm`.
+    prev: Vec<f32>,
+    warm: bool,
+    /// The safe action, the shifted sequence's new last step.
+    safe: Vec<f32>,
+    one_cost: Vec<f32>,
 }
 
 impl RandomShooting {
     /// A planner with horizon H = `horizon` and K = `samples` sequences; `range` (if
     /// given) narrows sampling to ±range per dimension within the bounds; the samples are
-    /// rolled out on up to `threads` threads (the result does not depend on it).
+    /// rolled out on up to `threads` threads (the result does not depend on it);
+    /// `warm_start` carries the chosen sequence over to the next call (module docs).
     pub fn new(
         bounds: Bounds,
         horizon: usize,
@@ -99,6 +115,7 @@ impl RandomShooting {
         range: Option<&PerDim>,
         seed: u64,
         threads: usize,
+        warm_start: bool,
     ) -> Result<RandomShooting, PlanError> {
         if horizon == 0 || samples == 0 {
             return Err(PlanError::Config(
@@ -124,7 +141,18 @@ impl RandomShooting {
             .zip(&sample_lo)
             .map(|(h, l)| h - l)
             .collect();
+        let safe: Vec<f32> = bounds
+            .lo
+            .iter()
+            .zip(&bounds.hi)
+            .map(|(l, h)| 0f32.clamp(*l, *h))
+            .collect();
         Ok(RandomShooting {
+            warm_start,
+            prev: vec![0.0; horizon * m],
+            warm: false,
+            safe,
+            one_cost: vec![0.0; 1],
             population: Population::new(samples, horizon, m, threads),
             folded: FoldedSet::default(),
             bounds,
@@ -139,8 +167,18 @@ impl RandomShooting {
     }
 }
 
+impl RandomShooting {
+    /// With warm start, the sequence (H × m) the last plan took its action from, which
+    /// the next plan scores shifted; `None` without warm start or after a reset.
+    pub fn sequence(&self) -> Option<&[f32]> {
+        (self.warm_start && self.warm).then_some(&self.prev[..])
+    }
+}
+
 impl Planner for RandomShooting {
-    fn reset(&mut self) {}
+    fn reset(&mut self) {
+        self.warm = false;
+    }
 
     fn reseed(&mut self, seed: u64) {
         self.rng = Pcg64Mcg::seed_from_u64(seed);
@@ -155,17 +193,41 @@ impl Planner for RandomShooting {
         let pop = &mut self.population;
         let model = self.folded.load(model);
         pop.sample_and_evaluate(model, cost, x0, seed, &self.uniform);
-        match argmin_finite(pop.costs()) {
-            Some(j) => {
-                let mut action = vec![0.0; self.bounds.dim()];
+        let (m, h) = (self.bounds.dim(), self.horizon);
+        let best = argmin_finite(pop.costs()).map(|j| (j, pop.costs()[j]));
+        if self.warm_start && self.warm {
+            // The previous plan, one step on: kept if nothing fresh beats it.
+            self.prev.copy_within(m.., 0);
+            self.prev[(h - 1) * m..].copy_from_slice(&self.safe);
+            let scratch = pop.scratch();
+            model.costs(cost, x0, &self.prev, 1, h, m, &mut self.one_cost, scratch);
+            let c = self.one_cost[0];
+            if c.is_finite() && best.is_none_or(|(_, b)| c <= b) {
+                return Ok(Plan {
+                    action: self.prev[..m].to_vec(),
+                    predicted_cost: c,
+                    fallback: None,
+                });
+            }
+        }
+        match best {
+            Some((j, c)) => {
+                let mut action = vec![0.0; m];
                 pop.first_action(j, &mut action);
+                if self.warm_start {
+                    pop.sequence(j, &mut self.prev);
+                    self.warm = true;
+                }
                 Ok(Plan {
                     action,
-                    predicted_cost: pop.costs()[j],
+                    predicted_cost: c,
                     fallback: None,
                 })
             }
-            None => Ok(self.bounds.fallback(Fallback::NonFiniteCost)),
+            None => {
+                self.warm = false;
+                Ok(self.bounds.fallback(Fallback::NonFiniteCost))
+            }
         }
     }
 
