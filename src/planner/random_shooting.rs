@@ -165,9 +165,7 @@ impl RandomShooting {
             rng: Pcg64Mcg::seed_from_u64(seed),
         })
     }
-}
 
-impl RandomShooting {
     /// With warm start, the sequence (H × m) the last plan took its action from, which
     /// the next plan scores shifted; `None` without warm start or after a reset.
     pub fn sequence(&self) -> Option<&[f32]> {
