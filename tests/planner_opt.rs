@@ -187,15 +187,20 @@ fn each_planner_finds_the_minimiser_of_a_quadratic() {
     }
 }
 
-#[test]
-fn each_planner_drives_a_point_mass_to_the_origin() {
-    let model = Linear::point_mass(0.1);
-    let c = cost(
+/// ‖p‖² + 0.1 v² + 0.001 u² for [`Linear::point_mass`].
+fn point_mass_cost() -> Cost {
+    cost(
         "[[terms]]\nkind = \"state_quadratic\"\nindices = [0, 1]\nweights = [1.0, 0.1]\n\
          [[terms]]\nkind = \"action_quadratic\"\nweight = 0.001\n",
         2,
         1,
-    );
+    )
+}
+
+#[test]
+fn each_planner_drives_a_point_mass_to_the_origin() {
+    let model = Linear::point_mass(0.1);
+    let c = point_mass_cost();
     for cfg in configs(10) {
         let mut p = build(&cfg, &[-2.0], &[2.0], 5).expect("build");
         p.reset();
@@ -362,12 +367,7 @@ fn sequence_cost(model: &Linear, c: &Cost, x0: &[f32], seq: &[f32]) -> f32 {
 #[test]
 fn shooting_warm_start_keeps_the_previous_plan_while_it_is_cheapest() {
     let model = Linear::point_mass(0.1);
-    let c = cost(
-        "[[terms]]\nkind = \"state_quadratic\"\nindices = [0, 1]\nweights = [1.0, 0.1]\n\
-         [[terms]]\nkind = \"action_quadratic\"\nweight = 0.001\n",
-        2,
-        1,
-    );
+    let c = point_mass_cost();
     let (h, k) = (8, 30);
     let shooting = |warm: bool| {
         RandomShooting::new(

@@ -95,8 +95,9 @@ pub struct RandomShooting {
     folded: FoldedSet,
     /// Whether the previous plan is carried over (see the module docs).
     warm_start: bool,
-    /// The previous call's chosen sequence (H × m), valid when `warm`.
+    /// The previous call's chosen sequence (H × m).
     prev: Vec<f32>,
+    /// Whether `prev` holds a sequence to carry over (only ever set with `warm_start`).
     warm: bool,
     /// The safe action, the shifted sequence's new last step.
     safe: Vec<f32>,
@@ -141,17 +142,11 @@ impl RandomShooting {
             .zip(&sample_lo)
             .map(|(h, l)| h - l)
             .collect();
-        let safe: Vec<f32> = bounds
-            .lo
-            .iter()
-            .zip(&bounds.hi)
-            .map(|(l, h)| 0f32.clamp(*l, *h))
-            .collect();
         Ok(RandomShooting {
             warm_start,
             prev: vec![0.0; horizon * m],
             warm: false,
-            safe,
+            safe: bounds.safe_action(),
             one_cost: vec![0.0; 1],
             population: Population::new(samples, horizon, m, threads),
             folded: FoldedSet::default(),
@@ -169,7 +164,7 @@ impl RandomShooting {
     /// With warm start, the sequence (H × m) the last plan took its action from, which
     /// the next plan scores shifted; `None` without warm start or after a reset.
     pub fn sequence(&self) -> Option<&[f32]> {
-        (self.warm_start && self.warm).then_some(&self.prev[..])
+        self.warm.then_some(&self.prev[..])
     }
 }
 
@@ -193,7 +188,7 @@ impl Planner for RandomShooting {
         pop.sample_and_evaluate(model, cost, x0, seed, &self.uniform);
         let (m, h) = (self.bounds.dim(), self.horizon);
         let best = argmin_finite(pop.costs()).map(|j| (j, pop.costs()[j]));
-        if self.warm_start && self.warm {
+        if self.warm {
             // The previous plan, one step on: kept if nothing fresh beats it.
             self.prev.copy_within(m.., 0);
             self.prev[(h - 1) * m..].copy_from_slice(&self.safe);
