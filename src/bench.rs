@@ -228,6 +228,7 @@ fn shooting(horizon: usize, samples: usize) -> PlannerConfig {
         range: None,
         threads: 1,
         warm_start: false,
+        hold: 0.0,
     }
 }
 

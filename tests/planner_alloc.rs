@@ -89,6 +89,7 @@ fn plan_allocates_only_its_result() {
             range: None,
             threads: 1,
             warm_start: false,
+            hold: 0.0,
         },
         PlannerConfig::Cem {
             horizon: 10,

@@ -130,6 +130,15 @@ fn configs(horizon: usize) -> Vec<PlannerConfig> {
             range: None,
             threads: 1,
             warm_start: false,
+            hold: 0.0,
+        },
+        PlannerConfig::RandomShooting {
+            horizon,
+            samples: 2000,
+            range: None,
+            threads: 1,
+            warm_start: false,
+            hold: 0.8,
         },
         PlannerConfig::Cem {
             horizon,
@@ -163,7 +172,7 @@ fn each_planner_finds_the_minimiser_of_a_quadratic() {
     );
     let x0 = [-0.4f32, 0.7];
     let u_star = [(0.5 + 0.4) / 1.5, (-0.2 - 0.7) / 1.5];
-    for (cfg, tol) in configs(1).into_iter().zip([0.08, 0.02, 1e-3]) {
+    for (cfg, tol) in configs(1).into_iter().zip([0.08, 0.08, 0.02, 1e-3]) {
         let mut p = build(&cfg, &[-1.0, -1.0], &[1.0, 1.0], 3).expect("build");
         let plan = p.plan(&model, &c, &x0).expect("plan");
         assert!(plan.fallback.is_none());
@@ -333,8 +342,8 @@ fn cem_warm_start_shifts_the_mean() {
     cem.reset();
     assert_eq!(cem.warm_start_mean(), vec![0.25; 5]);
     // Same seed, same plans.
-    let mut a = build(&configs(5)[1], &[-2.0], &[2.0], 77).expect("build");
-    let mut b = build(&configs(5)[1], &[-2.0], &[2.0], 77).expect("build");
+    let mut a = build(&configs(5)[2], &[-2.0], &[2.0], 77).expect("build");
+    let mut b = build(&configs(5)[2], &[-2.0], &[2.0], 77).expect("build");
     for _ in 0..3 {
         assert_eq!(
             a.plan(&model, &c, &[1.0, 0.0]).expect("plan"),
@@ -653,7 +662,8 @@ fn planner_config_is_a_tagged_enum() {
             samples: 2000,
             range: None,
             threads: 1,
-            warm_start: false
+            warm_start: false,
+            hold: 0.0
         }
     ));
     // Unknown keys and kinds are parse errors.
@@ -662,6 +672,10 @@ fn planner_config_is_a_tagged_enum() {
     // An init_var of the wrong length fails when built.
     let w: Wrap = toml::from_str("[planner]\nkind = \"cem\"\ninit_var = [1, 2]\n").expect("parse");
     assert!(build(&w.planner, &[-1.0; 3], &[1.0; 3], 0).is_err());
+    // A hold of 1 or more (every value repeated for ever) fails when built.
+    let w: Wrap =
+        toml::from_str("[planner]\nkind = \"random_shooting\"\nhold = 1.0\n").expect("parse");
+    assert!(build(&w.planner, &[-1.0], &[1.0], 0).is_err());
     // Range narrows random shooting.
     let w: Wrap =
         toml::from_str("[planner]\nkind = \"random_shooting\"\nrange = [0.1]\nsamples = 50\n")

@@ -56,6 +56,7 @@ fn plans_do_not_depend_on_the_thread_count() {
             range: None,
             threads: 1,
             warm_start: false,
+            hold: 0.0,
         },
         PlannerConfig::Cem {
             horizon: 5,

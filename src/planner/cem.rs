@@ -32,7 +32,7 @@ struct Gaussian<'a> {
 
 impl Sampler for Gaussian<'_> {
     #[inline(always)]
-    fn fill(&self, rng: &mut Lanes, t: usize, rows: &mut [f32]) {
+    fn fill(&self, rng: &mut Lanes, t: usize, _prev: &[f32], rows: &mut [f32]) {
         let m = self.bounds.dim();
         let (mean, sd) = (&self.mean[t * m..(t + 1) * m], &self.sd[t * m..(t + 1) * m]);
         for row in rows.chunks_exact_mut(m) {

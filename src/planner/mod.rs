@@ -143,6 +143,13 @@ pub enum PlannerConfig {
         /// Algorithm 3, like CEM's warm start). Default false.
         #[serde(default)]
         warm_start: bool,
+        /// Probability in [0, 1) that a sampled torque repeats the same sequence's
+        /// previous step instead of a fresh uniform draw: each value is still uniform
+        /// within the bounds, but a sequence pushes the same way for 1 / (1 − hold) steps
+        /// on average (a choice beyond the thesis' Algorithm 3). Default 0: every step
+        /// drawn afresh.
+        #[serde(default)]
+        hold: f32,
     },
     /// Cross-entropy method, Algorithm 4.
     Cem {
@@ -351,15 +358,19 @@ pub fn build(
             range,
             threads,
             warm_start,
-        } => Box::new(RandomShooting::new(
-            bounds,
-            *horizon,
-            *samples,
-            range.as_ref(),
-            seed,
-            *threads,
-            *warm_start,
-        )?),
+            hold,
+        } => Box::new(
+            RandomShooting::new(
+                bounds,
+                *horizon,
+                *samples,
+                range.as_ref(),
+                seed,
+                *threads,
+                *warm_start,
+            )?
+            .with_hold(*hold)?,
+        ),
         PlannerConfig::Cem {
             horizon,
             samples,

@@ -32,8 +32,9 @@ pub(crate) const LANES: usize = 16;
 /// A sampler writes the actions of horizon step `t` for a batch of rows (`rows` holds
 /// n × m values), finite and within the planner's bounds.
 pub(crate) trait Sampler: Sync {
-    /// Fills `rows` with the actions of step `t`.
-    fn fill(&self, rng: &mut Lanes, t: usize, rows: &mut [f32]);
+    /// Fills `rows` with the actions of step `t`; `prev` holds the same rows' actions of
+    /// step `t − 1` (empty at `t = 0`).
+    fn fill(&self, rng: &mut Lanes, t: usize, prev: &[f32], rows: &mut [f32]);
 }
 
 /// Sixteen xoshiro128++ generators side by side (Blackman and Vigna 2018), stepped
@@ -241,9 +242,11 @@ impl Population {
                     #[inline(always)]
                     || {
                         let mut rng = Lanes::new(block_seed(seed, b));
-                        let n = block.len;
-                        for (t, rows) in block.seqs.chunks_exact_mut(n * m).enumerate() {
-                            sampler.fill(&mut rng, t, rows);
+                        let nm = block.len * m;
+                        for t in 0..h {
+                            let (done, rest) = block.seqs.split_at_mut(t * nm);
+                            let prev = &done[done.len().saturating_sub(nm)..];
+                            sampler.fill(&mut rng, t, prev, &mut rest[..nm]);
                         }
                     },
                 );

@@ -11,6 +11,14 @@
 //! beside the K fresh ones and kept when it is still the cheapest. A plan found once is
 //! then not lost to the next call's draw, so the executed actions follow one sequence
 //! until a better one turns up instead of jumping between unrelated random ones.
+//!
+//! Hold (optional, off by default; also beyond Algorithm 3): each sampled torque repeats
+//! the same sequence's torque of the step before with probability `hold` instead of
+//! being drawn afresh. Every value is still uniform within the bounds, but a sequence
+//! keeps pushing one way for 1 / (1 − hold) steps on average. With every step drawn
+//! afresh, a sequence's torques over the horizon mostly cancel, and among K = 2000 draws
+//! hardly any pushes steadily in one direction, which is what moving the arm or sliding
+//! the peg takes.
 
 use rand::{RngCore, SeedableRng};
 use rand_pcg::Pcg64Mcg;
@@ -30,6 +38,8 @@ struct Uniform {
     lo: Vec<f32>,
     width: Vec<f32>,
     hi: Vec<f32>,
+    /// Probability that a value repeats the previous step's instead of a fresh draw.
+    hold: f32,
 }
 
 impl Uniform {
@@ -45,7 +55,25 @@ impl Uniform {
 
 impl Sampler for Uniform {
     #[inline(always)]
-    fn fill(&self, rng: &mut Lanes, _t: usize, rows: &mut [f32]) {
+    fn fill(&self, rng: &mut Lanes, _t: usize, prev: &[f32], rows: &mut [f32]) {
+        self.fresh(rng, rows);
+        if self.hold > 0.0 && !prev.is_empty() {
+            for (out, before) in rows.chunks_mut(LANES).zip(prev.chunks(LANES)) {
+                let r = rng.next_unit();
+                for ((u, b), r) in out.iter_mut().zip(before).zip(r) {
+                    if r < self.hold {
+                        *u = *b;
+                    }
+                }
+            }
+        }
+    }
+}
+
+impl Uniform {
+    /// Fresh uniform values for every entry of `rows`.
+    #[inline(always)]
+    fn fresh(&self, rng: &mut Lanes, rows: &mut [f32]) {
         let mut groups = rows.chunks_exact_mut(self.lo.len());
         for group in &mut groups {
             let pattern = self
@@ -105,6 +133,18 @@ pub struct RandomShooting {
 }
 
 impl RandomShooting {
+    /// The planner with each sampled value repeating the same sequence's previous step
+    /// with probability `hold` in [0, 1) instead of a fresh uniform draw (module docs).
+    pub fn with_hold(mut self, hold: f32) -> Result<RandomShooting, PlanError> {
+        if !(0.0..1.0).contains(&hold) {
+            return Err(PlanError::Config(
+                "random_shooting: hold must be in [0, 1)".into(),
+            ));
+        }
+        self.uniform.hold = hold;
+        Ok(self)
+    }
+
     /// A planner with horizon H = `horizon` and K = `samples` sequences; `range` (if
     /// given) narrows sampling to ±range per dimension within the bounds; the samples are
     /// rolled out on up to `threads` threads (the result does not depend on it);
@@ -155,6 +195,7 @@ impl RandomShooting {
                 lo: sample_lo.repeat(LANES),
                 width: width.repeat(LANES),
                 hi: sample_hi.repeat(LANES),
+                hold: 0.0,
             },
             horizon,
             rng: Pcg64Mcg::seed_from_u64(seed),
@@ -230,5 +271,50 @@ impl Planner for RandomShooting {
 
     fn kind(&self) -> &'static str {
         "random_shooting"
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Step 0 and step 1 of `rows` sequences in [-2, 1] × [0, 4], drawn with `hold`.
+    fn two_steps(hold: f32, rows: usize) -> (Vec<f32>, Vec<f32>) {
+        let bounds = Bounds::new(&[-2.0, 0.0], &[1.0, 4.0]).expect("bounds");
+        let rs = RandomShooting::new(bounds, 2, rows, None, 1, 1, false)
+            .and_then(|p| p.with_hold(hold))
+            .expect("planner");
+        let mut rng = Lanes::new(7);
+        let (mut first, mut second) = (vec![0.0; rows * 2], vec![0.0; rows * 2]);
+        rs.uniform.fill(&mut rng, 0, &[], &mut first);
+        rs.uniform.fill(&mut rng, 1, &first, &mut second);
+        (first, second)
+    }
+
+    #[test]
+    fn hold_repeats_the_previous_step_with_its_probability_and_stays_uniform() {
+        let rows = 20_000;
+        for hold in [0.0f32, 0.5, 0.8] {
+            let (first, second) = two_steps(hold, rows);
+            let repeated = first.iter().zip(&second).filter(|(a, b)| a == b).count();
+            let share = repeated as f32 / (2 * rows) as f32;
+            assert!((share - hold).abs() < 0.015, "hold {hold}: {share}");
+            // Each dimension stays uniform within its bounds: its mean is the midpoint.
+            for (d, (lo, hi)) in [(-2.0f32, 1.0f32), (0.0, 4.0)].into_iter().enumerate() {
+                let vals: Vec<f32> = second.iter().skip(d).step_by(2).copied().collect();
+                assert!(vals.iter().all(|v| (lo..=hi).contains(v)));
+                let mean = vals.iter().sum::<f32>() / rows as f32;
+                assert!((mean - (lo + hi) / 2.0).abs() < 0.03 * (hi - lo), "{mean}");
+            }
+        }
+    }
+
+    #[test]
+    fn hold_must_be_below_one() {
+        let bounds = || Bounds::new(&[-1.0], &[1.0]).expect("bounds");
+        let rs = || RandomShooting::new(bounds(), 3, 10, None, 1, 1, false).expect("planner");
+        assert!(rs().with_hold(1.0).is_err());
+        assert!(rs().with_hold(-0.1).is_err());
+        assert!(rs().with_hold(0.9).is_ok());
     }
 }
