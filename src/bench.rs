@@ -221,14 +221,14 @@ fn cost(text: &str, state_dim: usize, action_dim: usize) -> Result<Cost, BenchEr
     Ok(Cost::new(&cfg, state_dim, action_dim)?)
 }
 
-fn shooting(horizon: usize, samples: usize) -> PlannerConfig {
+fn shooting(horizon: usize, samples: usize, hold: f32) -> PlannerConfig {
     PlannerConfig::RandomShooting {
         horizon,
         samples,
         range: None,
         threads: 1,
         warm_start: false,
-        hold: 0.0,
+        hold,
     }
 }
 
@@ -279,7 +279,7 @@ fn tasks(members: usize) -> Result<Vec<Task>, BenchError> {
         hi,
         x0,
         planners: vec![
-            (shooting(10, 2000), Some(31.6)),
+            (shooting(10, 2000, 0.8), Some(31.6)), // the insertion configs' hold
             (
                 cem(
                     10,
@@ -301,7 +301,7 @@ fn tasks(members: usize) -> Result<Vec<Task>, BenchError> {
         hi: vec![10.0],
         x0: vec![0.01, -0.02, 0.005, 0.01],
         planners: vec![
-            (shooting(8, 20), None),
+            (shooting(8, 20, 0.0), None),
             (cem(8, 10, 5, PerDim::Scalar(25.0)), None),
             (gradient(5, 3), None),
         ],
@@ -333,6 +333,12 @@ fn flops_per_plan(cfg: &PlannerConfig, layers: &[usize]) -> f64 {
 
 fn setting(cfg: &PlannerConfig) -> String {
     match cfg {
+        PlannerConfig::RandomShooting {
+            horizon,
+            samples,
+            hold,
+            ..
+        } if *hold > 0.0 => format!("K={samples} H={horizon} hold={hold}"),
         PlannerConfig::RandomShooting {
             horizon, samples, ..
         } => format!("K={samples} H={horizon}"),

@@ -89,7 +89,8 @@ fn plan_allocates_only_its_result() {
             range: None,
             threads: 1,
             warm_start: false,
-            hold: 0.0,
+            // The shooting configs' hold: its sampling path must not allocate either.
+            hold: 0.8,
         },
         PlannerConfig::Cem {
             horizon: 10,

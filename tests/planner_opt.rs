@@ -672,10 +672,12 @@ fn planner_config_is_a_tagged_enum() {
     // An init_var of the wrong length fails when built.
     let w: Wrap = toml::from_str("[planner]\nkind = \"cem\"\ninit_var = [1, 2]\n").expect("parse");
     assert!(build(&w.planner, &[-1.0; 3], &[1.0; 3], 0).is_err());
-    // A hold of 1 or more (every value repeated for ever) fails when built.
-    let w: Wrap =
-        toml::from_str("[planner]\nkind = \"random_shooting\"\nhold = 1.0\n").expect("parse");
-    assert!(build(&w.planner, &[-1.0], &[1.0], 0).is_err());
+    // A hold outside [0, 1) (at 1 every value is repeated for ever) fails when built.
+    for hold in ["1.0", "-0.1"] {
+        let text = format!("[planner]\nkind = \"random_shooting\"\nhold = {hold}\n");
+        let w: Wrap = toml::from_str(&text).expect("parse");
+        assert!(build(&w.planner, &[-1.0], &[1.0], 0).is_err(), "{hold}");
+    }
     // Range narrows random shooting.
     let w: Wrap =
         toml::from_str("[planner]\nkind = \"random_shooting\"\nrange = [0.1]\nsamples = 50\n")

@@ -51,26 +51,7 @@ impl Uniform {
             *u = if v > *hi { *hi } else { v };
         }
     }
-}
 
-impl Sampler for Uniform {
-    #[inline(always)]
-    fn fill(&self, rng: &mut Lanes, _t: usize, prev: &[f32], rows: &mut [f32]) {
-        self.fresh(rng, rows);
-        if self.hold > 0.0 && !prev.is_empty() {
-            for (out, before) in rows.chunks_mut(LANES).zip(prev.chunks(LANES)) {
-                let r = rng.next_unit();
-                for ((u, b), r) in out.iter_mut().zip(before).zip(r) {
-                    if r < self.hold {
-                        *u = *b;
-                    }
-                }
-            }
-        }
-    }
-}
-
-impl Uniform {
     /// Fresh uniform values for every entry of `rows`.
     #[inline(always)]
     fn fresh(&self, rng: &mut Lanes, rows: &mut [f32]) {
@@ -107,6 +88,23 @@ impl Uniform {
                 &self.width[at.clone()],
                 &self.hi[at],
             );
+        }
+    }
+}
+
+impl Sampler for Uniform {
+    #[inline(always)]
+    fn fill(&self, rng: &mut Lanes, _t: usize, prev: &[f32], rows: &mut [f32]) {
+        self.fresh(rng, rows);
+        if self.hold > 0.0 && !prev.is_empty() {
+            for (out, before) in rows.chunks_mut(LANES).zip(prev.chunks(LANES)) {
+                let r = rng.next_unit();
+                for ((u, b), r) in out.iter_mut().zip(before).zip(r) {
+                    if r < self.hold {
+                        *u = *b;
+                    }
+                }
+            }
         }
     }
 }
@@ -278,43 +276,29 @@ impl Planner for RandomShooting {
 mod tests {
     use super::*;
 
-    /// Step 0 and step 1 of `rows` sequences in [-2, 1] × [0, 4], drawn with `hold`.
-    fn two_steps(hold: f32, rows: usize) -> (Vec<f32>, Vec<f32>) {
-        let bounds = Bounds::new(&[-2.0, 0.0], &[1.0, 4.0]).expect("bounds");
-        let rs = RandomShooting::new(bounds, 2, rows, None, 1, 1, false)
-            .and_then(|p| p.with_hold(hold))
-            .expect("planner");
-        let mut rng = Lanes::new(7);
-        let (mut first, mut second) = (vec![0.0; rows * 2], vec![0.0; rows * 2]);
-        rs.uniform.fill(&mut rng, 0, &[], &mut first);
-        rs.uniform.fill(&mut rng, 1, &first, &mut second);
-        (first, second)
-    }
-
     #[test]
     fn hold_repeats_the_previous_step_with_its_probability_and_stays_uniform() {
-        let rows = 20_000;
+        let (rows, bounds) = (20_000, [(-2.0f32, 1.0f32), (0.0, 4.0)]);
         for hold in [0.0f32, 0.5, 0.8] {
-            let (first, second) = two_steps(hold, rows);
+            let b = Bounds::new(&[-2.0, 0.0], &[1.0, 4.0]).expect("bounds");
+            let rs = RandomShooting::new(b, 2, rows, None, 1, 1, false)
+                .and_then(|p| p.with_hold(hold))
+                .expect("planner");
+            // Steps 0 and 1 of `rows` sequences.
+            let mut rng = Lanes::new(7);
+            let (mut first, mut second) = (vec![0.0; rows * 2], vec![0.0; rows * 2]);
+            rs.uniform.fill(&mut rng, 0, &[], &mut first);
+            rs.uniform.fill(&mut rng, 1, &first, &mut second);
             let repeated = first.iter().zip(&second).filter(|(a, b)| a == b).count();
             let share = repeated as f32 / (2 * rows) as f32;
             assert!((share - hold).abs() < 0.015, "hold {hold}: {share}");
             // Each dimension stays uniform within its bounds: its mean is the midpoint.
-            for (d, (lo, hi)) in [(-2.0f32, 1.0f32), (0.0, 4.0)].into_iter().enumerate() {
+            for (d, (lo, hi)) in bounds.into_iter().enumerate() {
                 let vals: Vec<f32> = second.iter().skip(d).step_by(2).copied().collect();
                 assert!(vals.iter().all(|v| (lo..=hi).contains(v)));
                 let mean = vals.iter().sum::<f32>() / rows as f32;
                 assert!((mean - (lo + hi) / 2.0).abs() < 0.03 * (hi - lo), "{mean}");
             }
         }
-    }
-
-    #[test]
-    fn hold_must_be_below_one() {
-        let bounds = || Bounds::new(&[-1.0], &[1.0]).expect("bounds");
-        let rs = || RandomShooting::new(bounds(), 3, 10, None, 1, 1, false).expect("planner");
-        assert!(rs().with_hold(1.0).is_err());
-        assert!(rs().with_hold(-0.1).is_err());
-        assert!(rs().with_hold(0.9).is_ok());
     }
 }
