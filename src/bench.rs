@@ -338,10 +338,14 @@ fn setting(cfg: &PlannerConfig) -> String {
             samples,
             hold,
             ..
-        } if *hold > 0.0 => format!("K={samples} H={horizon} hold={hold}"),
-        PlannerConfig::RandomShooting {
-            horizon, samples, ..
-        } => format!("K={samples} H={horizon}"),
+        } => {
+            let hold = if *hold > 0.0 {
+                format!(" hold={hold}")
+            } else {
+                String::new()
+            };
+            format!("K={samples} H={horizon}{hold}")
+        }
         PlannerConfig::Cem {
             horizon,
             samples,

@@ -123,23 +123,18 @@ fn cost(toml_text: &str, s: usize, m: usize) -> Cost {
 }
 
 fn configs(horizon: usize) -> Vec<PlannerConfig> {
+    // Random shooting twice: every step drawn afresh, and the shooting configs' hold.
+    let shooting = |hold| PlannerConfig::RandomShooting {
+        horizon,
+        samples: 2000,
+        range: None,
+        threads: 1,
+        warm_start: false,
+        hold,
+    };
     vec![
-        PlannerConfig::RandomShooting {
-            horizon,
-            samples: 2000,
-            range: None,
-            threads: 1,
-            warm_start: false,
-            hold: 0.0,
-        },
-        PlannerConfig::RandomShooting {
-            horizon,
-            samples: 2000,
-            range: None,
-            threads: 1,
-            warm_start: false,
-            hold: 0.8,
-        },
+        shooting(0.0),
+        shooting(0.8),
         PlannerConfig::Cem {
             horizon,
             samples: 200,
