@@ -147,6 +147,8 @@ pub struct BenchReport {
     pub warmup: usize,
     /// Members of the model each plan is scored under.
     pub ensemble: usize,
+    /// The kernels this CPU runs ([`crate::model::vector_kernels`]).
+    pub vector_kernels: String,
     /// The matrix-product rate per task.
     pub roofline: Vec<Roofline>,
     /// Per planner.
@@ -686,6 +688,7 @@ pub fn run(opts: &BenchOptions) -> Result<BenchReport, BenchError> {
         plans: opts.plans,
         warmup: opts.warmup,
         ensemble: opts.ensemble.max(1),
+        vector_kernels: crate::model::vector_kernels().to_string(),
         roofline,
         planners,
     })
@@ -694,8 +697,9 @@ pub fn run(opts: &BenchOptions) -> Result<BenchReport, BenchError> {
 /// The report as a table.
 pub fn format_table(r: &BenchReport) -> String {
     let mut out = format!(
-        "mbmpc bench: {} thread(s), {} timed plans per planner after {} warm-up plans{}\n",
+        "mbmpc bench: {} thread(s), {} kernels, {} timed plans per planner after {} warm-up plans{}\n",
         r.threads,
+        r.vector_kernels,
         r.plans,
         r.warmup,
         if r.ensemble > 1 {

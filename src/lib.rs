@@ -12,6 +12,7 @@ pub mod dataset;
 pub mod evaluate;
 pub mod fmu;
 pub mod fsutil;
+pub mod host;
 pub mod lcm;
 pub mod logger;
 pub mod model;

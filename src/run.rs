@@ -548,6 +548,7 @@ pub fn run(config_path: &Path, opts: &RunOptions) -> Result<RunSummary> {
     if let Some(label) = &opts.label {
         std::fs::write(dir.join("label"), format!("{label}\n"))?;
     }
+    record_host(&dir);
     execute(cfg, dir, ResumePoint::FRESH, opts)
 }
 
@@ -590,7 +591,21 @@ pub fn resume(dir: &Path, opts: &RunOptions) -> Result<RunSummary> {
             }
         );
     }
+    record_host(&dir);
     execute(cfg, dir, point, opts)
+}
+
+/// Appends this machine to `dir/host.toml` ([`crate::host`]); a problem with that file is
+/// printed, not fatal: it describes the run and holds none of its data.
+fn record_host(dir: &Path) {
+    match crate::host::record(dir, crate::host::this_host()) {
+        Ok(None) => {}
+        Ok(Some(warning)) => eprintln!("mbmpc run: warning: {warning}"),
+        Err(e) => eprintln!(
+            "mbmpc run: warning: {}: {e}",
+            dir.join("host.toml").display()
+        ),
+    }
 }
 
 /// Cuts a run directory back to its last fully completed iteration: iterations.csv to

@@ -168,6 +168,12 @@ fn killed_then_resumed(extra: &[&str]) -> Vec<String> {
     };
     let models = names(&resumed);
     assert_eq!(names(&reference), models);
+    // host.toml: one session for the uninterrupted run, the start and the resume here.
+    let sessions = |d: &Path| {
+        let text = std::fs::read_to_string(d.join("host.toml")).unwrap_or_default();
+        text.matches("[[session]]").count()
+    };
+    assert_eq!((sessions(&reference), sessions(&resumed)), (1, 2));
     for f in &models {
         let f = format!("models/{f}");
         assert_eq!(

@@ -203,6 +203,23 @@ pub fn row_times_rows(a: &[f32], w: &[f32], stride: usize, out: &mut [f32]) {
 /// The column block of [`row_times_rows`].
 pub const ROW_LANES: usize = 16;
 
+/// Which kernels the network and cost loops run on this CPU: `"avx512"` (AVX-512F),
+/// `"avx2+fma"`, or `"plain"`. Each sums in its own order, so results (and whole runs) are
+/// bit-for-bit repeatable on CPUs with the same value and differ slightly between values.
+pub fn vector_kernels() -> &'static str {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::is_x86_feature_detected as has;
+        if has!("avx512f") {
+            return "avx512";
+        }
+        if has!("avx2") && has!("fma") {
+            return "avx2+fma";
+        }
+    }
+    "plain"
+}
+
 /// Runs `f` compiled for the widest vector instructions this CPU has (AVX-512 or AVX2
 /// with FMA, detected at run time; plain otherwise), so that the elementwise loops `f`
 /// inlines (normalisation, cost terms, sampling) are vectorised as wide as the matrix

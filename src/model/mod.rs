@@ -12,7 +12,7 @@ pub mod train;
 pub use data::{DataError, Transitions};
 pub use dynamics::{Dynamics, DynamicsModel, Ensemble, MlpStep, Normalizer};
 pub use file::{file_sha256, load, load_ensemble, load_with_meta, member_path, save, ModelMeta};
-pub use mlp::{Mlp, WeightInit, Workspace};
+pub use mlp::{vector_kernels, Mlp, WeightInit, Workspace};
 pub use train::{renormalize, train, train_from, TrainConfig, TrainError, TrainReport};
 
 use thiserror::Error;
