@@ -134,10 +134,52 @@ pub struct ExperimentConfig {
     /// Algorithm 1, the default) or after every episode. Default `iteration`.
     #[serde(default)]
     pub refit: Refit,
+    /// Exploration when the plant is stuck (`[experiment.stall]`); off when absent.
+    #[serde(default)]
+    pub stall: Option<StallExplore>,
 }
 
 fn default_explore_range() -> f64 {
     0.5
+}
+
+/// Stall exploration, a choice of ours beyond the thesis' epsilon-greedy: at an MPC step
+/// where a watched point has moved less than `distance` over the last `steps` steps and
+/// the task's success test does not yet hold, the step explores with probability
+/// `epsilon` (instead of `[experiment] epsilon`) over `range` × the action bounds
+/// (instead of `explore_range`). A planner whose model is wrong in contact can push the
+/// same way for the rest of an episode; the random pushes try what it does not predict,
+/// and the data then holds their effect.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StallExplore {
+    /// Probability of a random action at a stalled step, in [0, 1].
+    pub epsilon: f64,
+    /// The random action's range as a fraction of the action bounds, in [0, 1].
+    pub range: f64,
+    /// Steps looked back, at least 1.
+    pub steps: usize,
+    /// Movement below which the point counts as stalled, in state units (m), > 0.
+    pub distance: f64,
+    /// State indices of the watched point. Default: the first point of a `points_near`
+    /// success test.
+    #[serde(default)]
+    pub indices: Vec<usize>,
+}
+
+impl StallExplore {
+    /// The watched indices: `indices`, else the success test's first point.
+    pub fn watched(&self, task: &TaskConfig) -> Vec<usize> {
+        if !self.indices.is_empty() {
+            return self.indices.clone();
+        }
+        match &task.success {
+            crate::task::Success::PointsNear { indices, .. } => {
+                indices.iter().take(3).copied().collect()
+            }
+            crate::task::Success::Survive => Vec::new(),
+        }
+    }
 }
 
 /// When `mbmpc run` refits the model ([`ExperimentConfig::refit`]).
@@ -407,6 +449,34 @@ impl Config {
                 "experiment.explore_range".into(),
                 "must be in [0, 1]".into(),
             ));
+        }
+        if let Some(st) = &self.experiment.stall {
+            let key = |k: &str| format!("experiment.stall.{k}");
+            if !(0.0..=1.0).contains(&st.epsilon) {
+                return Err((key("epsilon"), "must be in [0, 1]".into()));
+            }
+            if !(0.0..=1.0).contains(&st.range) {
+                return Err((key("range"), "must be in [0, 1]".into()));
+            }
+            if st.steps == 0 {
+                return Err((key("steps"), "must be at least 1".into()));
+            }
+            if !(st.distance.is_finite() && st.distance > 0.0) {
+                return Err((key("distance"), "must be finite and > 0".into()));
+            }
+            let watched = st.watched(&self.task);
+            if watched.is_empty() {
+                return Err((
+                    key("indices"),
+                    "needed: the task's success test has no point to watch".into(),
+                ));
+            }
+            if let Some(i) = watched.iter().find(|&&i| i >= n) {
+                return Err((
+                    key("indices"),
+                    format!("index {i} is outside the {n}-value state"),
+                ));
+            }
         }
         if !(1..=16).contains(&self.model.ensemble) {
             return Err((

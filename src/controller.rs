@@ -33,6 +33,10 @@ pub struct Controller {
     x32: Vec<f32>,
     /// The PD's exploration noise of the previous step (empty at an episode's start).
     pd_noise: Vec<f64>,
+    /// `[experiment.stall]`'s watched state indices (empty: off).
+    stall_watch: Vec<usize>,
+    /// The watched point at each MPC step of this episode, flat.
+    stall_history: Vec<f64>,
 }
 
 /// The `POLICY_*` codes of robot_command_t.
@@ -47,6 +51,11 @@ impl Controller {
         let lo: Vec<f32> = config.task.action_low.iter().map(|&v| v as f32).collect();
         let hi: Vec<f32> = config.task.action_high.iter().map(|&v| v as f32).collect();
         let planner = planner::build(&config.planner, &lo, &hi, config.experiment.seed)?;
+        let stall_watch = match &config.experiment.stall {
+            Some(st) => st.watched(&config.task),
+            None => Vec::new(),
+        };
+        let stall_capacity = stall_watch.len() * (config.task.steps + 1);
         Ok(Controller {
             config: config.clone(),
             cost,
@@ -56,6 +65,8 @@ impl Controller {
             rng: Pcg64Mcg::seed_from_u64(0),
             x32: vec![0.0; n],
             pd_noise: Vec::new(),
+            stall_watch,
+            stall_history: Vec::with_capacity(stall_capacity),
         })
     }
 
@@ -90,6 +101,34 @@ impl Controller {
         self.planner.reseed(stream_seed(seed, Stream::Planner));
         self.planner.reset();
         self.pd_noise.clear();
+        self.stall_history.clear();
+    }
+
+    /// Whether `x` is a stalled step (`[experiment.stall]`): records the watched point,
+    /// then compares it with its value `steps` MPC steps ago.
+    fn stalled(&mut self, x: &[f64]) -> bool {
+        let Some(st) = &self.config.experiment.stall else {
+            return false;
+        };
+        let d = self.stall_watch.len();
+        if d == 0 {
+            return false;
+        }
+        self.stall_history
+            .extend(self.stall_watch.iter().map(|&i| x[i]));
+        let n = self.stall_history.len() / d;
+        if n <= st.steps {
+            return false;
+        }
+        let now = &self.stall_history[(n - 1) * d..];
+        let then = &self.stall_history[(n - 1 - st.steps) * d..(n - st.steps) * d];
+        let moved = now
+            .iter()
+            .zip(then)
+            .map(|(a, b)| (a - b) * (a - b))
+            .sum::<f64>()
+            .sqrt();
+        moved < st.distance && !self.config.task.success(x, true)
     }
 
     fn uniform(&mut self, scale: f64) -> Vec<f64> {
@@ -173,9 +212,15 @@ impl Controller {
 
     fn mpc(&mut self, x: &[f64]) -> Action {
         let m = self.config.action_dim();
-        let eps = self.config.experiment.epsilon;
+        let stalled = self.stalled(x);
+        let (eps, scale) = match &self.config.experiment.stall {
+            Some(st) if stalled => (st.epsilon, st.range),
+            _ => (
+                self.config.experiment.epsilon,
+                self.config.experiment.explore_range,
+            ),
+        };
         if eps > 0.0 && self.rng.gen::<f64>() < eps {
-            let scale = self.config.experiment.explore_range;
             return Action {
                 u: self.uniform(scale),
                 policy: POLICY_EXPLORE,
