@@ -114,8 +114,13 @@ impl Controller {
         if d == 0 {
             return false;
         }
-        self.stall_history
-            .extend(self.stall_watch.iter().map(|&i| x[i]));
+        // An index past the state (a config built without validation) reads NaN: never
+        // a stall.
+        self.stall_history.extend(
+            self.stall_watch
+                .iter()
+                .map(|&i| x.get(i).copied().unwrap_or(f64::NAN)),
+        );
         let n = self.stall_history.len() / d;
         if n <= st.steps {
             return false;

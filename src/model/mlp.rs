@@ -226,17 +226,14 @@ pub fn vector_kernels() -> &'static str {
 /// kernels. Only what `f` inlines benefits; the arithmetic it asks for is the same.
 #[inline(always)]
 pub fn with_wide_vectors<R>(f: impl FnOnce() -> R) -> R {
+    // The same detection as `vector_kernels`, so that what it reports is what runs.
     #[cfg(target_arch = "x86_64")]
-    {
-        use std::arch::is_x86_feature_detected as has;
-        if has!("avx512f") {
-            // SAFETY: the CPU has the feature the function is compiled for.
-            return unsafe { wide::avx512(f) };
-        }
-        if has!("avx2") && has!("fma") {
-            // SAFETY: as above.
-            return unsafe { wide::avx2(f) };
-        }
+    match vector_kernels() {
+        // SAFETY: the CPU has the feature the function is compiled for.
+        "avx512" => return unsafe { wide::avx512(f) },
+        // SAFETY: as above.
+        "avx2+fma" => return unsafe { wide::avx2(f) },
+        _ => {}
     }
     f()
 }
