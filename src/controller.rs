@@ -104,16 +104,13 @@ impl Controller {
         self.stall_history.clear();
     }
 
-    /// Whether `x` is a stalled step (`[experiment.stall]`): records the watched point,
-    /// then compares it with its value `steps` MPC steps ago.
-    fn stalled(&mut self, x: &[f64]) -> bool {
-        let Some(st) = &self.config.experiment.stall else {
-            return false;
-        };
-        let d = self.stall_watch.len();
-        if d == 0 {
-            return false;
-        }
+    /// The exploration probability and range of a stalled step (`[experiment.stall]`),
+    /// `None` otherwise: records the watched point, then compares it with its value
+    /// `steps` MPC steps ago.
+    fn stall_exploration(&mut self, x: &[f64]) -> Option<(f64, f64)> {
+        let st = self.config.experiment.stall.as_ref()?;
+        // Validation makes `stall_watch` non-empty whenever the table is there.
+        let d = self.stall_watch.len().max(1);
         // An index past the state (a config built without validation) reads NaN: never
         // a stall.
         self.stall_history.extend(
@@ -123,7 +120,7 @@ impl Controller {
         );
         let n = self.stall_history.len() / d;
         if n <= st.steps {
-            return false;
+            return None;
         }
         let now = &self.stall_history[(n - 1) * d..];
         let then = &self.stall_history[(n - 1 - st.steps) * d..(n - st.steps) * d];
@@ -133,7 +130,8 @@ impl Controller {
             .map(|(a, b)| (a - b) * (a - b))
             .sum::<f64>()
             .sqrt();
-        moved < st.distance && !self.config.task.success(x, true)
+        (moved < st.distance && !self.config.task.success(x, true))
+            .then_some((st.epsilon, st.range))
     }
 
     fn uniform(&mut self, scale: f64) -> Vec<f64> {
@@ -217,14 +215,10 @@ impl Controller {
 
     fn mpc(&mut self, x: &[f64]) -> Action {
         let m = self.config.action_dim();
-        let stalled = self.stalled(x);
-        let (eps, scale) = match &self.config.experiment.stall {
-            Some(st) if stalled => (st.epsilon, st.range),
-            _ => (
-                self.config.experiment.epsilon,
-                self.config.experiment.explore_range,
-            ),
-        };
+        let (eps, scale) = self.stall_exploration(x).unwrap_or((
+            self.config.experiment.epsilon,
+            self.config.experiment.explore_range,
+        ));
         if eps > 0.0 && self.rng.gen::<f64>() < eps {
             return Action {
                 u: self.uniform(scale),

@@ -203,37 +203,64 @@ pub fn row_times_rows(a: &[f32], w: &[f32], stride: usize, out: &mut [f32]) {
 /// The column block of [`row_times_rows`].
 pub const ROW_LANES: usize = 16;
 
-/// Which kernels the network and cost loops run on this CPU: `"avx512"` (AVX-512F),
-/// `"avx2+fma"`, or `"plain"`. Each sums in its own order, so results (and whole runs) are
-/// bit-for-bit repeatable on CPUs with the same value and differ slightly between values.
-pub fn vector_kernels() -> &'static str {
-    #[cfg(target_arch = "x86_64")]
-    {
-        use std::arch::is_x86_feature_detected as has;
-        if has!("avx512f") {
-            return "avx512";
-        }
-        if has!("avx2") && has!("fma") {
-            return "avx2+fma";
-        }
-    }
-    "plain"
+/// Which kernels the network and cost loops run on this CPU. Each sums in its own order,
+/// so results (and whole runs) are bit-for-bit repeatable on CPUs with the same kernels
+/// and differ slightly between them.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum VectorKernels {
+    /// AVX-512F.
+    Avx512,
+    /// AVX2 with FMA.
+    Avx2Fma,
+    /// Neither.
+    Plain,
 }
 
-/// Runs `f` compiled for the widest vector instructions this CPU has (AVX-512 or AVX2
-/// with FMA, detected at run time; plain otherwise), so that the elementwise loops `f`
-/// inlines (normalisation, cost terms, sampling) are vectorised as wide as the matrix
-/// kernels. Only what `f` inlines benefits; the arithmetic it asks for is the same.
+impl VectorKernels {
+    /// This CPU's, detected at run time (the detection is cached by the standard library).
+    #[inline(always)]
+    pub fn detect() -> VectorKernels {
+        #[cfg(target_arch = "x86_64")]
+        {
+            use std::arch::is_x86_feature_detected as has;
+            if has!("avx512f") {
+                return VectorKernels::Avx512;
+            }
+            if has!("avx2") && has!("fma") {
+                return VectorKernels::Avx2Fma;
+            }
+        }
+        VectorKernels::Plain
+    }
+
+    /// `"avx512"`, `"avx2+fma"` or `"plain"`.
+    pub fn name(self) -> &'static str {
+        match self {
+            VectorKernels::Avx512 => "avx512",
+            VectorKernels::Avx2Fma => "avx2+fma",
+            VectorKernels::Plain => "plain",
+        }
+    }
+}
+
+/// The name of this CPU's [`VectorKernels`].
+pub fn vector_kernels() -> &'static str {
+    VectorKernels::detect().name()
+}
+
+/// Runs `f` compiled for the widest vector instructions this CPU has
+/// ([`VectorKernels::detect`]), so that the elementwise loops `f` inlines (normalisation,
+/// cost terms, sampling) are vectorised as wide as the matrix kernels. Only what `f`
+/// inlines benefits; the arithmetic it asks for is the same.
 #[inline(always)]
 pub fn with_wide_vectors<R>(f: impl FnOnce() -> R) -> R {
-    // The same detection as `vector_kernels`, so that what it reports is what runs.
     #[cfg(target_arch = "x86_64")]
-    match vector_kernels() {
+    match VectorKernels::detect() {
         // SAFETY: the CPU has the feature the function is compiled for.
-        "avx512" => return unsafe { wide::avx512(f) },
+        VectorKernels::Avx512 => return unsafe { wide::avx512(f) },
         // SAFETY: as above.
-        "avx2+fma" => return unsafe { wide::avx2(f) },
-        _ => {}
+        VectorKernels::Avx2Fma => return unsafe { wide::avx2(f) },
+        VectorKernels::Plain => {}
     }
     f()
 }
