@@ -286,6 +286,33 @@ pub struct Channels {
     pub process: String,
 }
 
+impl Channels {
+    /// Every channel of the run.
+    pub fn all(&self) -> [&str; 7] {
+        [
+            &self.state,
+            &self.command,
+            &self.episode,
+            &self.report,
+            &self.model,
+            &self.model_status,
+            &self.process,
+        ]
+    }
+
+    /// An LCM subscription pattern (a POSIX extended regular expression, anchored by
+    /// liblcm) matching exactly these channels. `<prefix>.*` would also match the
+    /// channels of a longer prefix (`MBMPC_` would take `MBMPC_S1_STATE`).
+    pub fn pattern(&self) -> String {
+        let names: Vec<String> = self
+            .all()
+            .iter()
+            .map(|c| crate::lcm::transport::escape_channel(c))
+            .collect();
+        format!("({})", names.join("|"))
+    }
+}
+
 impl LcmConfig {
     pub fn channels(&self) -> Channels {
         let p = &self.prefix;

@@ -14,7 +14,7 @@
 //! uninterrupted one. `--record` writes all traffic under the run's prefix to
 //! DIR/traffic.lcmlog. At the end the runner writes DIR/report/ (`mbmpc report`).
 
-use std::collections::HashMap;
+use std::collections::{HashMap, HashSet};
 use std::fs::{File, OpenOptions};
 use std::io::Write;
 use std::os::unix::process::CommandExt;
@@ -26,7 +26,8 @@ use anyhow::{anyhow, bail, Context, Result};
 
 use crate::config::{self, Config, PolicyKind, Refit};
 use crate::dataset;
-use crate::lcm::transport::{escape_channel, Inbox, Lcm, RawMessage};
+use crate::lcm::transport::{Inbox, Lcm, RawMessage};
+use crate::lcm::LcmMessage;
 use crate::msg::{
     episode_control_t, episode_report_t, model_update_t, process_status_t, robot_command_t,
 };
@@ -78,6 +79,27 @@ impl ChildGuard {
             std::thread::sleep(Duration::from_millis(10));
         }
         None
+    }
+
+    /// The child's process id, while it is ours to wait for.
+    pub fn pid(&self) -> Option<u32> {
+        self.child.as_ref().map(Child::id)
+    }
+
+    /// Asks the child to stop (SIGTERM: it finishes its turn, syncs and exits), waits up
+    /// to `timeout`, then kills it.
+    pub fn terminate(&mut self, timeout: Duration) {
+        if let Some(pid) = self.pid() {
+            if self.exited().is_none() {
+                // SAFETY: kill(2) with a pid of our own unreaped child.
+                unsafe {
+                    libc::kill(pid as libc::pid_t, libc::SIGTERM);
+                }
+            }
+        }
+        if self.wait_timeout(timeout).is_none() {
+            self.kill();
+        }
     }
 
     pub fn kill(&mut self) {
@@ -254,6 +276,12 @@ struct Session {
     /// Commands seen in the current episode (live progress).
     episode_commands: usize,
     recorder: Option<Recorder>,
+    /// Process ids of this run's children (the trainers' too): a status from any other
+    /// pid is another experiment's process on this run's channels.
+    own_pids: HashSet<i32>,
+    /// Set when another experiment was heard: the run then stops its own children
+    /// without the shutdown message, which the other experiment's would take too.
+    foreign: bool,
 }
 
 /// `--record`: every message under the run's prefix, written as an LCM event log.
@@ -286,6 +314,13 @@ impl Session {
         self.lcm.handle_timeout(dt)?;
         self.lcm.drain()?;
         while let Some(s) = self.statuses.pop() {
+            if !self.own_pids.contains(&s.pid) {
+                self.foreign = true;
+                bail!(
+                    "{}",
+                    in_use_message(&self.config, &format!("{} (pid {})", s.process, s.pid))
+                );
+            }
             if s.state == process_status_t::STATE_ERROR {
                 let log = self.dir.join("logs").join(format!("{}.log", s.process));
                 bail!(
@@ -446,6 +481,7 @@ impl Session {
         let url = self.config.lcm.url.clone().unwrap_or_default();
         let started = Instant::now();
         let mut child = spawn_role("train", &args, &self.dir.join("logs/train.log"), &url)?;
+        self.own_pids.extend(child.pid().map(|p| p as i32));
         let timeout = Duration::from_secs_f64(self.config.lcm.train_timeout_s);
         loop {
             self.pump(Duration::from_millis(20))?;
@@ -541,6 +577,7 @@ pub fn run(config_path: &Path, opts: &RunOptions) -> Result<RunSummary> {
             dir.display()
         );
     }
+    check_channels_free(&cfg)?;
     std::fs::create_dir_all(dir.join("models"))?;
     std::fs::create_dir_all(dir.join("logs"))?;
     let dir = std::fs::canonicalize(&dir)?;
@@ -572,6 +609,7 @@ pub fn resume(dir: &Path, opts: &RunOptions) -> Result<RunSummary> {
                 .unwrap_or_else(|_| crate::lcm::transport::DEFAULT_URL.to_string()),
         );
     }
+    check_channels_free(&cfg)?;
     if !opts.sets.is_empty() {
         config::write_resolved(&cfg, &cfg_path)?;
     }
@@ -743,6 +781,49 @@ fn free_name(dir: &Path, stem: &str, ext: &str) -> PathBuf {
         .unwrap_or(first)
 }
 
+/// How long a run listens on its channels before it starts: more than the heartbeat
+/// period, so that every live mbmpc process there is heard.
+const LISTEN_BEFORE_START: Duration = Duration::from_millis(1300);
+
+/// The error for channels another experiment uses; `heard` names what was heard there.
+fn in_use_message(cfg: &Config, heard: &str) -> String {
+    format!(
+        "another experiment is on this run's channels (lcm.url {}, lcm.prefix \"{}\"): heard {heard}. \
+         Runs side by side need a port or a prefix of their own, e.g. --set lcm.prefix={}B_ \
+         or --set \"lcm.url=udpm://239.255.76.67:<port>?ttl=0\"",
+        cfg.lcm.url.as_deref().unwrap_or(crate::lcm::transport::DEFAULT_URL),
+        cfg.lcm.prefix,
+        cfg.lcm.prefix,
+    )
+}
+
+/// Fails, before anything of the run is touched, when another experiment is using the
+/// run's channels (the same `lcm.url` and `lcm.prefix`). Two runs there answer each
+/// other's states, log each other's transitions and take each other's shutdown. Listens
+/// for [`LISTEN_BEFORE_START`]; a run that starts at the same moment is caught later, by
+/// the foreign pids of its heartbeats ([`Session::pump`]).
+pub fn check_channels_free(cfg: &Config) -> Result<()> {
+    let url = cfg.lcm.url.clone().unwrap_or_default();
+    let mut lcm = Lcm::new(Some(&url))?;
+    let ch = cfg.lcm.channels();
+    let traffic = lcm.subscribe_raw_pattern(&ch.pattern(), 1000)?;
+    let deadline = Instant::now() + LISTEN_BEFORE_START;
+    while Instant::now() < deadline {
+        lcm.handle_timeout(Duration::from_millis(50))?;
+        lcm.drain()?;
+        if let Some(m) = traffic.pop() {
+            let heard = match process_status_t::decode(&m.data) {
+                Ok(st) if m.channel == ch.process => {
+                    format!("{} (pid {}) on {}", st.process, st.pid, m.channel)
+                }
+                _ => format!("a message on {}", m.channel),
+            };
+            bail!("{}", in_use_message(cfg, &heard));
+        }
+    }
+    Ok(())
+}
+
 /// Starts the children and runs the loop from `point`; writes the report at the end.
 fn execute(cfg: Config, dir: PathBuf, point: ResumePoint, opts: &RunOptions) -> Result<RunSummary> {
     let url = cfg.lcm.url.clone().unwrap_or_default();
@@ -753,8 +834,7 @@ fn execute(cfg: Config, dir: PathBuf, point: ResumePoint, opts: &RunOptions) -> 
     let ch = cfg.lcm.channels();
     let recorder = if opts.record {
         let path = free_name(&dir, "traffic", "lcmlog");
-        let inbox =
-            lcm.subscribe_raw_pattern(&format!("{}.*", escape_channel(&cfg.lcm.prefix)), 200_000)?;
+        let inbox = lcm.subscribe_raw_pattern(&ch.pattern(), 200_000)?;
         Some(Recorder {
             inbox,
             writer: EventLogWriter::create(&path)?,
@@ -781,6 +861,11 @@ fn execute(cfg: Config, dir: PathBuf, point: ResumePoint, opts: &RunOptions) -> 
             &url,
         )?);
     }
+    let own_pids = children
+        .iter()
+        .filter_map(ChildGuard::pid)
+        .map(|p| p as i32)
+        .collect();
     let mut s = Session {
         lcm,
         config: cfg.clone(),
@@ -795,19 +880,28 @@ fn execute(cfg: Config, dir: PathBuf, point: ResumePoint, opts: &RunOptions) -> 
         progress: Progress::new(&cfg, opts, point),
         episode_commands: 0,
         recorder,
+        own_pids,
+        foreign: false,
     };
     let result = run_loop(&mut s, opts, point);
     s.progress.finish();
-    // Ask the children to exit, then make sure they did.
-    let bye = episode_control_t {
-        utime: proc::now_us(),
-        action: episode_control_t::ACTION_SHUTDOWN,
-        ..Default::default()
-    };
-    let _ = s.lcm.publish(&ch.episode, &bye);
-    for c in &mut s.children {
-        if c.wait_timeout(Duration::from_secs(3)).is_none() {
-            c.kill();
+    if s.foreign {
+        // The shutdown message would stop the other experiment's processes too.
+        for c in &mut s.children {
+            c.terminate(Duration::from_secs(3));
+        }
+    } else {
+        // Ask the children to exit, then make sure they did.
+        let bye = episode_control_t {
+            utime: proc::now_us(),
+            action: episode_control_t::ACTION_SHUTDOWN,
+            ..Default::default()
+        };
+        let _ = s.lcm.publish(&ch.episode, &bye);
+        for c in &mut s.children {
+            if c.wait_timeout(Duration::from_secs(3)).is_none() {
+                c.kill();
+            }
         }
     }
     if let Some(r) = s.recorder.as_mut() {

@@ -537,3 +537,30 @@ fn huge_timeouts_do_not_overflow() {
         Some(ping(1))
     );
 }
+
+#[test]
+fn a_runs_channel_pattern_takes_its_own_channels_only() {
+    let cfg = |prefix: &str| mbmpc::config::LcmConfig {
+        prefix: prefix.to_string(),
+        ..Default::default()
+    };
+    let short = cfg("MBMPC_").channels();
+    let long = cfg("MBMPC_S1_").channels();
+    let mut lcm = memq();
+    let inbox = lcm
+        .subscribe_raw_pattern(&short.pattern(), 100)
+        .expect("subscribe");
+    for c in long.all().iter().chain(short.all().iter()) {
+        lcm.publish_raw(c, b"x").expect("publish");
+    }
+    lcm.publish_raw("MBMPC_STATEX", b"x").expect("publish");
+    lcm.drain().expect("drain");
+    let got: Vec<String> = std::iter::from_fn(|| inbox.pop())
+        .map(|m| m.channel)
+        .collect();
+    let want: Vec<String> = short.all().iter().map(|c| c.to_string()).collect();
+    assert_eq!(
+        got, want,
+        "a longer prefix's channels, or a longer name, matched"
+    );
+}
