@@ -24,15 +24,7 @@ const SETS: [&str; 4] = [
 ];
 
 fn run_cmd(out: &Path, url: &str, extra: &[&str]) -> Command {
-    let mut cmd = Command::new(env!("CARGO_BIN_EXE_mbmpc"));
-    cmd.arg("run")
-        .arg(repo().join("configs/cartpole-smoke.toml"))
-        .arg("--out")
-        .arg(out)
-        .arg("--quiet")
-        .arg("--no-report")
-        .arg("--set")
-        .arg(format!("lcm.url=\"{url}\""));
+    let mut cmd = common::mbmpc_run(&repo().join("configs/cartpole-smoke.toml"), out, url);
     for s in SETS.iter().chain(extra) {
         cmd.arg("--set").arg(s);
     }

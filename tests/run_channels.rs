@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Duration;
 
-use common::{unique_lcm_url, wait_until, ChildGuard};
+use common::{alive, children_of, unique_lcm_url, wait_until, ChildGuard};
 
 fn repo() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -22,15 +22,8 @@ fn mbmpc() -> Command {
 
 /// A cart-pole run long enough to overlap with the other process of each test.
 fn run_cmd(out: &Path, url: &str, iterations: usize) -> Command {
-    let mut cmd = mbmpc();
-    cmd.arg("run")
-        .arg(repo().join("configs/cartpole-smoke.toml"))
-        .arg("--out")
-        .arg(out)
-        .arg("--quiet")
-        .arg("--no-report")
-        .args(["--set", &format!("lcm.url=\"{url}\"")])
-        .args(["--set", &format!("experiment.iterations={iterations}")])
+    let mut cmd = common::mbmpc_run(&repo().join("configs/cartpole-smoke.toml"), out, url);
+    cmd.args(["--set", &format!("experiment.iterations={iterations}")])
         .args(["--set", "experiment.seed=7"]);
     cmd
 }
@@ -130,26 +123,5 @@ fn a_foreign_process_on_the_channels_stops_the_run_without_its_shutdown() {
             wait_until(Duration::from_secs(5), || !alive(pid)),
             "child {pid} of the run outlived it"
         );
-    }
-}
-
-/// The pids of a process's children.
-fn children_of(pid: u32) -> Vec<u32> {
-    let path = format!("/proc/{pid}/task/{pid}/children");
-    std::fs::read_to_string(path)
-        .unwrap_or_default()
-        .split_whitespace()
-        .filter_map(|s| s.parse().ok())
-        .collect()
-}
-
-fn alive(pid: u32) -> bool {
-    // A zombie has exited; only a running or sleeping process counts.
-    match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
-        Ok(stat) => !stat
-            .rsplit(')')
-            .next()
-            .is_some_and(|rest| rest.trim_start().starts_with('Z')),
-        Err(_) => false,
     }
 }

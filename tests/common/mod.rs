@@ -194,3 +194,38 @@ impl Drop for ChildGuard {
         }
     }
 }
+
+/// The pids of a process's children.
+pub fn children_of(pid: u32) -> Vec<u32> {
+    let path = format!("/proc/{pid}/task/{pid}/children");
+    std::fs::read_to_string(path)
+        .unwrap_or_default()
+        .split_whitespace()
+        .filter_map(|s| s.parse().ok())
+        .collect()
+}
+
+/// Whether a process is running (a zombie has exited).
+pub fn alive(pid: u32) -> bool {
+    match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
+        Ok(stat) => !stat
+            .rsplit(')')
+            .next()
+            .is_some_and(|rest| rest.trim_start().starts_with('Z')),
+        Err(_) => false,
+    }
+}
+
+/// `mbmpc run CONFIG --out OUT --quiet --no-report --set lcm.url="URL"`.
+pub fn mbmpc_run(config: &Path, out: &Path, url: &str) -> Command {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_mbmpc"));
+    cmd.arg("run")
+        .arg(config)
+        .arg("--out")
+        .arg(out)
+        .arg("--quiet")
+        .arg("--no-report")
+        .arg("--set")
+        .arg(format!("lcm.url=\"{url}\""));
+    cmd
+}
