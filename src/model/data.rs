@@ -1,6 +1,6 @@
 //! The transition data set D (thesis 3.2): one row per observed (x, u, x') transition,
 //! row-major in flat `f32` vectors, tagged with the RL iteration that produced it (the
-//! initial-data collection is iteration -1), and the training window over iterations
+//! initial-data collection is iteration 0), and the training window over iterations
 //! (thesis 4.4.1: "only the data produced in the most recent five iterations").
 
 use thiserror::Error;
@@ -34,7 +34,7 @@ pub struct Transitions {
     pub u: Vec<f32>,
     /// Next states x_{k+1}, n × s.
     pub x_next: Vec<f32>,
-    /// RL iteration of each row; -1 for the initial data.
+    /// RL iteration of each row; 0 for the initial data.
     pub iteration: Vec<i32>,
 }
 
@@ -87,7 +87,7 @@ impl Transitions {
     }
 
     /// The rows whose iteration is among the `last_n_iterations` most recent distinct
-    /// iterations present (the highest numbers; the initial data, -1, is the oldest), in
+    /// iterations present (the highest numbers; the initial data, 0, is the oldest), in
     /// their original order. `window(0)` is empty.
     pub fn window(&self, last_n_iterations: usize) -> Transitions {
         let mut distinct: Vec<i32> = self.iteration.clone();
