@@ -49,6 +49,8 @@ pub struct IterRow {
     pub input_cost: f64,
     pub compute_ms_mean: f64,
     pub compute_ms_std: f64,
+    /// The slowest planning step of the iteration (NaN when the column is absent).
+    pub compute_ms_max: f64,
     pub prediction_error: f64,
     pub prediction_error_horizon: f64,
 }
@@ -109,9 +111,10 @@ pub fn read_iterations(path: &Path) -> Result<Vec<IterRow>, ReportError> {
         need("state_cost")?,
         need("input_cost")?,
     );
-    let (cm, csd, cp, cph) = (
+    let (cm, csd, cmx, cp, cph) = (
         col("compute_ms_mean"),
         col("compute_ms_std"),
+        col("compute_ms_max"),
         col("prediction_error"),
         col("prediction_error_horizon"),
     );
@@ -131,6 +134,7 @@ pub fn read_iterations(path: &Path) -> Result<Vec<IterRow>, ReportError> {
             input_cost: f(Some(cic)),
             compute_ms_mean: f(cm),
             compute_ms_std: f(csd),
+            compute_ms_max: f(cmx),
             prediction_error: f(cp),
             prediction_error_horizon: f(cph),
         });
@@ -1122,6 +1126,91 @@ pub fn summary_markdown(groups: &[(String, Vec<&RunData>)]) -> String {
             );
         }
     }
+    md.push_str(&curves_markdown(groups));
+    md
+}
+
+/// One run's learning curve in the terms of the thesis' Figures 4.9 and 4.10: how soon
+/// every episode of an iteration succeeds, and how reliably it does after that.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LearningCurve {
+    /// Successes per learning iteration, in order.
+    pub successes: Vec<f64>,
+    /// Their sum, and the episodes of those iterations.
+    pub total: f64,
+    pub episodes: f64,
+    /// The first iteration in which every episode succeeded.
+    pub first_full: Option<i32>,
+    /// Of the iterations after `first_full`: how many had at most one failed episode,
+    /// and how many there were.
+    pub near_full_after: (usize, usize),
+    /// The slowest planning step of the run, ms (NaN if not recorded).
+    pub compute_ms_max: f64,
+}
+
+/// The learning curve of a run's iterations (iteration 0, the initial data, excluded).
+pub fn learning_curve(rows: &[IterRow]) -> LearningCurve {
+    let rows: Vec<&IterRow> = rows.iter().filter(|r| r.iteration >= 1).collect();
+    let full = |r: &IterRow| r.episodes > 0.0 && r.successes >= r.episodes;
+    let first = rows.iter().position(|r| full(r));
+    let after = first.map_or(&[][..], |i| &rows[i + 1..]);
+    LearningCurve {
+        successes: rows.iter().map(|r| r.successes).collect(),
+        total: rows.iter().map(|r| r.successes).sum(),
+        episodes: rows.iter().map(|r| r.episodes).sum(),
+        first_full: first.map(|i| rows[i].iteration),
+        near_full_after: (
+            after
+                .iter()
+                .filter(|r| r.successes >= r.episodes - 1.0)
+                .count(),
+            after.len(),
+        ),
+        compute_ms_max: rows
+            .iter()
+            .map(|r| r.compute_ms_max)
+            .filter(|v| v.is_finite())
+            .fold(f64::NAN, f64::max),
+    }
+}
+
+/// The markdown section with every run's learning curve.
+fn curves_markdown(groups: &[(String, Vec<&RunData>)]) -> String {
+    let mut md = String::from(
+        "\n## Successes per iteration, per run (thesis Figures 4.9, 4.10)\n\n\
+         \"First full\": the first iteration in which every episode succeeded; \"at most one \
+         failure after\": of the iterations after it, those with at most one failed episode.\n\n\
+         | method | run | successes per iteration | total | first full | at most one failure after | compute ms max |\n\
+         | --- | --- | --- | --- | --- | --- | --- |\n",
+    );
+    for (label, runs) in groups {
+        for run in runs {
+            let c = learning_curve(&run.iterations);
+            let per: Vec<String> = c.successes.iter().map(|v| format!("{v}")).collect();
+            let after = match (c.first_full, c.near_full_after) {
+                (None, _) => "–".to_string(),
+                (Some(_), (_, 0)) => "(none after)".to_string(),
+                (Some(_), (k, n)) => format!("{k} of {n} ({:.0} %)", 100.0 * k as f64 / n as f64),
+            };
+            let name = run.dir.file_name().map_or_else(
+                || run.dir.display().to_string(),
+                |n| n.to_string_lossy().into_owned(),
+            );
+            let _ = writeln!(
+                md,
+                "| {label} | {name} | {} | {} / {} | {} | {after} | {} |",
+                per.join(" "),
+                c.total,
+                c.episodes,
+                c.first_full.map_or("–".to_string(), |i| i.to_string()),
+                if c.compute_ms_max.is_finite() {
+                    format!("{:.1}", c.compute_ms_max)
+                } else {
+                    "–".to_string()
+                },
+            );
+        }
+    }
     md
 }
 
@@ -1254,6 +1343,42 @@ mod tests {
         assert_eq!(state_unit(xml, "qd_hinge"), "rad/s");
         assert_eq!(input_unit(xml, "slide"), "N");
         assert_eq!(input_unit(xml, "m2"), "N·m");
+    }
+
+    fn row(iteration: i32, successes: f64) -> IterRow {
+        IterRow {
+            iteration,
+            episodes: 5.0,
+            successes,
+            compute_ms_max: f64::from(iteration),
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn learning_curve_counts_first_full_and_near_full_after_it() {
+        let rows: Vec<IterRow> = [(0, 0.0), (1, 2.0), (2, 5.0), (3, 4.0), (4, 3.0), (5, 5.0)]
+            .iter()
+            .map(|&(i, s)| row(i, s))
+            .collect();
+        let c = learning_curve(&rows);
+        assert_eq!(
+            c.successes,
+            vec![2.0, 5.0, 4.0, 3.0, 5.0],
+            "iteration 0 excluded"
+        );
+        assert_eq!((c.total, c.episodes), (19.0, 25.0));
+        assert_eq!(c.first_full, Some(2));
+        assert_eq!(c.near_full_after, (2, 3), "4 and 5 count, 3 does not");
+        assert_eq!(c.compute_ms_max, 5.0);
+
+        let never = learning_curve(&[row(1, 4.0), row(2, 3.0)]);
+        assert_eq!((never.first_full, never.near_full_after), (None, (0, 0)));
+        let mut no_max = row(1, 5.0);
+        no_max.compute_ms_max = f64::NAN;
+        let last = learning_curve(&[no_max]);
+        assert_eq!((last.first_full, last.near_full_after), (Some(1), (0, 0)));
+        assert!(last.compute_ms_max.is_nan());
     }
 
     #[test]

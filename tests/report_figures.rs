@@ -101,6 +101,22 @@ fn run_report_and_three_method_comparison() {
         final_row.contains(&format!("{} / 2", last[2])),
         "{final_row}"
     );
+    // The run's learning curve: its successes per iteration, in order, and their total.
+    let successes: Vec<String> = std::fs::read_to_string(runs[1].join("iterations.csv"))
+        .unwrap()
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').nth(2).unwrap().to_string())
+        .collect();
+    let total: f64 = successes.iter().map(|v| v.parse::<f64>().unwrap()).sum();
+    let curve = summary
+        .lines()
+        .find(|l| l.starts_with("| cem | ") && l.contains(" / 4 |"))
+        .unwrap_or_else(|| panic!("no learning-curve row\n{summary}"));
+    assert!(
+        curve.contains(&format!("| {} | {total} / 4 |", successes.join(" "))),
+        "{curve}"
+    );
 
     // Three methods compared.
     let cmp = dir.path().join("cmp");
@@ -133,7 +149,12 @@ fn run_report_and_three_method_comparison() {
             .find(|s| s.starts_with(title))
             .unwrap_or_else(|| panic!("no section {title}\n{summary}"))
     };
-    for title in ["Final iteration", "Best iteration", "Per iteration"] {
+    for title in [
+        "Final iteration",
+        "Best iteration",
+        "Per iteration",
+        "Successes per iteration, per run",
+    ] {
         for m in ["random_shooting", "cem", "gradient"] {
             assert!(
                 section(title).contains(&format!("\n| {m} | ")),
