@@ -802,7 +802,7 @@ fn in_use_message(cfg: &Config, heard: &str) -> String {
 /// other's states, log each other's transitions and take each other's shutdown. Listens
 /// for [`LISTEN_BEFORE_START`]; a run that starts at the same moment is caught later, by
 /// the foreign pids of its heartbeats ([`Session::pump`]).
-pub fn check_channels_free(cfg: &Config) -> Result<()> {
+fn check_channels_free(cfg: &Config) -> Result<()> {
     let url = cfg.lcm.url.clone().unwrap_or_default();
     let mut lcm = Lcm::new(Some(&url))?;
     let ch = cfg.lcm.channels();
