@@ -1,6 +1,7 @@
 # mbmpc: the two commands of the README, and helpers.
 #   make experiment   set up, build, run the cart-pole CEM experiment (thesis Table 4.1)
-#   make test         set up, build, run the whole test suite in an isolated network namespace
+#   make test         set up, check formatting, lints and docs, build, run the whole test suite
+#                     in an isolated network namespace
 .PHONY: setup build experiment test lint spy clean
 
 setup:
@@ -12,13 +13,14 @@ build: setup
 experiment: build
 	target/release/mbmpc run configs/cartpole-cem.toml
 
-test: setup
+test: setup lint
 	cargo build --all-targets
 	scripts/netns-run.sh cargo test --offline --all-targets -- --test-threads=2
 
 lint: setup
 	cargo fmt --check
 	cargo clippy --all-targets -- -D warnings
+	RUSTDOCFLAGS="-D warnings" cargo doc --no-deps
 
 spy: setup
 	scripts/lcm-spy.sh

@@ -1,4 +1,8 @@
 //! The command line of the `mbmpc` binary: one subcommand per process role.
+//!
+//! The subcommands' doc comments are clap's help text, printed as written, so their
+//! placeholders (`runs/<task>-…`) are not HTML to rustdoc.
+#![allow(rustdoc::invalid_html_tags)]
 
 use std::path::PathBuf;
 

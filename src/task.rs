@@ -10,7 +10,7 @@ use serde::{Deserialize, Serialize};
 pub struct Limit {
     /// Index into the state vector.
     pub index: usize,
-    /// The episode ends when |x[index]| exceeds this.
+    /// The episode ends when `|x[index]|` exceeds this.
     pub max_abs: f64,
 }
 
@@ -31,7 +31,7 @@ pub enum Success {
     },
 }
 
-/// One quadratic term of the evaluation state cost: Σ_i (x[indices[i]] - target[i])².
+/// One quadratic term of the evaluation state cost: `Σ_i (x[indices[i]] − target[i])²`.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct EvalTerm {

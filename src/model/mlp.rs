@@ -75,7 +75,7 @@ impl Workspace {
     }
 }
 
-/// Row counts up to this use [`small`]'s matrix-vector loops instead of `sgemm`, whose
+/// Row counts up to this use the `small` module's matrix-vector loops instead of `sgemm`, whose
 /// packing of both operands costs more than the product for a handful of rows (the
 /// gradient planner's single sequence, cart-pole's small populations).
 pub const SMALL_ROWS: usize = 4;

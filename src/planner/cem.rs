@@ -9,7 +9,7 @@
 //! the variance restarts from the initial variance at every call, so the search width does
 //! not collapse across steps. [`Planner::reset`] restarts the mean from the initial mean.
 //!
-//! The sampling, the batched rollout and the threads are [`Population`]'s; this file is
+//! The sampling, the batched rollout and the threads are `Population`'s (`planner/population.rs`); this file is
 //! the algorithm: sample around the mean, score, refit to the elites, repeat.
 
 use rand::{RngCore, SeedableRng};

@@ -2,7 +2,7 @@
 //! uniformly within the bounds (or a narrower ±range), rolled out through the model in
 //! one batch per step, the first action of the cheapest returned.
 //!
-//! The sampling, the batched rollout and the threads are [`Population`]'s; this file is
+//! The sampling, the batched rollout and the threads are `Population`'s (`planner/population.rs`); this file is
 //! the algorithm: draw K sequences, score them, take the best one's first action.
 //!
 //! Warm start (optional, off by default; a choice beyond the thesis' Algorithm 3, as CEM's
