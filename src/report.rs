@@ -64,6 +64,8 @@ pub struct RunData {
     pub label: String,
     pub config: Option<Config>,
     pub iterations: Vec<IterRow>,
+    /// How the learning episodes ended, for a `points_near` task with a data set.
+    pub endings: Option<Endings>,
 }
 
 /// Reads a run directory's config.toml (if it loads) and iterations.csv.
@@ -81,11 +83,24 @@ pub fn load_run(dir: &Path) -> Result<RunData, ReportError> {
             dir.file_name()
                 .map_or("run".into(), |n| n.to_string_lossy().into_owned())
         });
+    let endings = match &config {
+        Some(cfg) if matches!(cfg.task.success, Success::PointsNear { .. }) => {
+            let data = dir.join("dataset.csv");
+            if data.exists() {
+                let rows = dataset::read_rows(&data, cfg.state_dim(), cfg.action_dim())?;
+                endings(&rows, &cfg.task)
+            } else {
+                None
+            }
+        }
+        _ => None,
+    };
     Ok(RunData {
         dir: dir.to_path_buf(),
         label,
         config,
         iterations,
+        endings,
     })
 }
 
@@ -1127,6 +1142,7 @@ pub fn summary_markdown(groups: &[(String, Vec<&RunData>)]) -> String {
         }
     }
     md.push_str(&curves_markdown(groups));
+    md.push_str(&endings_markdown(groups));
     md
 }
 
@@ -1210,6 +1226,149 @@ fn curves_markdown(groups: &[(String, Vec<&RunData>)]) -> String {
                 },
             );
         }
+    }
+    md
+}
+
+/// How one run's learning episodes (iteration 1 on, not the initial data) ended, for a
+/// task whose success is `points_near`. The distance is the one that decides success
+/// ([`crate::task::TaskConfig::point_distance`]: the largest of the tracked points'
+/// distances to their targets), after each step of the episode.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Endings {
+    /// The success radius, m.
+    pub radius: f64,
+    /// Episodes that ended within the radius.
+    pub successes: usize,
+    /// Of those, the median number of steps until every point was first within it.
+    pub first_within_median: f64,
+    /// Episodes that ended outside the radius.
+    pub failures: usize,
+    /// Their final distance: median and 90th percentile, m.
+    pub final_median: f64,
+    pub final_p90: f64,
+    /// Their smallest distance over the episode, median, m.
+    pub closest_median: f64,
+    /// Failures that ended within twice the radius.
+    pub within_twice: usize,
+    /// Failures that were within the radius at some step and left it again.
+    pub left: usize,
+}
+
+/// The `q`-quantile (0..1) of `v` by linear interpolation; NaN for no values.
+fn quantile(v: &mut [f64], q: f64) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(f64::total_cmp);
+    let pos = q.clamp(0.0, 1.0) * (v.len() - 1) as f64;
+    let (lo, hi) = (pos.floor() as usize, pos.ceil() as usize);
+    v[lo] + (v[hi] - v[lo]) * (pos - lo as f64)
+}
+
+/// [`Endings`] of the learning episodes in `rows` (a run's data set); None when the
+/// task's success is not `points_near` or there are no learning episodes. An episode's
+/// rows are taken in step order; a non-finite distance counts as outside the radius.
+pub fn endings(rows: &[dataset::Row], task: &crate::task::TaskConfig) -> Option<Endings> {
+    let Success::PointsNear { radius, .. } = task.success else {
+        return None;
+    };
+    let mut episodes: BTreeMap<(i32, i32), Vec<(i64, f64)>> = BTreeMap::new();
+    for r in rows.iter().filter(|r| r.iteration >= 1) {
+        let d = task.point_distance(&r.x_next)?;
+        episodes
+            .entry((r.iteration, r.episode))
+            .or_default()
+            .push((r.step, d));
+    }
+    if episodes.is_empty() {
+        return None;
+    }
+    let within = |d: f64| d <= radius;
+    let (mut first, mut finals, mut closest) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut successes, mut within_twice, mut left) = (0, 0, 0);
+    for steps in episodes.values_mut() {
+        steps.sort_by_key(|&(step, _)| step);
+        let last = steps.last().map_or(f64::NAN, |&(_, d)| d);
+        let entered = steps.iter().position(|&(_, d)| within(d));
+        if within(last) {
+            successes += 1;
+            first.push(entered.map_or(f64::NAN, |i| (i + 1) as f64));
+        } else {
+            finals.push(if last.is_nan() { f64::INFINITY } else { last });
+            closest.push(
+                steps
+                    .iter()
+                    .map(|&(_, d)| if d.is_nan() { f64::INFINITY } else { d })
+                    .fold(f64::INFINITY, f64::min),
+            );
+            within_twice += usize::from(last <= 2.0 * radius);
+            left += usize::from(entered.is_some());
+        }
+    }
+    Some(Endings {
+        radius,
+        successes,
+        first_within_median: quantile(&mut first, 0.5),
+        failures: finals.len(),
+        final_median: quantile(&mut finals, 0.5),
+        final_p90: quantile(&mut finals, 0.9),
+        closest_median: quantile(&mut closest, 0.5),
+        within_twice,
+        left,
+    })
+}
+
+/// The markdown section with every run's [`Endings`] (empty when no run has them).
+fn endings_markdown(groups: &[(String, Vec<&RunData>)]) -> String {
+    let rows: Vec<(&str, &RunData, &Endings)> = groups
+        .iter()
+        .flat_map(|(label, runs)| runs.iter().map(move |r| (label.as_str(), *r)))
+        .filter_map(|(label, r)| r.endings.as_ref().map(|e| (label, r, e)))
+        .collect();
+    let Some((_, _, e0)) = rows.first() else {
+        return String::new();
+    };
+    let mut md = format!(
+        "\n## How the learning episodes ended\n\n\
+         Distance: the largest of the tracked points' distances to their targets (success: \
+         at most {:.1} mm after the last step). \"Steps to enter\": for the successes, the \
+         median number of steps until every point was first within that radius. \
+         \"Closest\": for the failures, the median of their smallest distance over the \
+         episode; \"left\": failures that were within the radius at some step and ended \
+         outside it.\n\n\
+         | method | run | successes | steps to enter | failures | final distance, median / 90 % (mm) | closest, median (mm) | within 2 × radius | left |\n\
+         | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n",
+        e0.radius * 1e3
+    );
+    let mm = |v: f64| {
+        if v.is_finite() {
+            format!("{:.1}", v * 1e3)
+        } else {
+            "–".to_string()
+        }
+    };
+    for (label, run, e) in rows {
+        let name = run.dir.file_name().map_or_else(
+            || run.dir.display().to_string(),
+            |n| n.to_string_lossy().into_owned(),
+        );
+        let _ = writeln!(
+            md,
+            "| {label} | {name} | {} | {} | {} | {} / {} | {} | {} | {} |",
+            e.successes,
+            if e.first_within_median.is_finite() {
+                format!("{:.0}", e.first_within_median)
+            } else {
+                "–".to_string()
+            },
+            e.failures,
+            mm(e.final_median),
+            mm(e.final_p90),
+            mm(e.closest_median),
+            e.within_twice,
+            e.left,
+        );
     }
     md
 }
@@ -1379,6 +1538,74 @@ mod tests {
         let last = learning_curve(&[no_max]);
         assert_eq!((last.first_full, last.near_full_after), (Some(1), (0, 0)));
         assert!(last.compute_ms_max.is_nan());
+    }
+
+    /// Episodes of a one-point task (the point is the state itself, target 0, radius
+    /// 10 mm) given as the distance after each step; rows out of step order.
+    #[test]
+    fn endings_of_successes_and_failures() {
+        let task = crate::task::TaskConfig {
+            name: "t".into(),
+            steps: 4,
+            action_low: vec![-1.0],
+            action_high: vec![1.0],
+            terminate: vec![],
+            success: Success::PointsNear {
+                indices: vec![0, 1, 2],
+                target: vec![0.0; 3],
+                radius: 0.01,
+            },
+            eval: vec![],
+            pd: None,
+        };
+        let episodes: [(i32, i32, [f64; 4]); 5] = [
+            (0, 0, [0.0, 0.0, 0.0, 0.0]),        // initial data: not counted
+            (1, 0, [0.05, 0.02, 0.008, 0.005]),  // success, within after 3 steps
+            (1, 1, [0.05, 0.009, 0.003, 0.001]), // success, after 2
+            (2, 0, [0.05, 0.04, 0.03, 0.015]),   // failure, ends within 2 × radius
+            (2, 1, [0.05, 0.005, 0.03, 0.06]),   // failure, was within and left
+        ];
+        let mut rows = Vec::new();
+        for (iteration, episode, ds) in episodes {
+            for (k, d) in ds.iter().enumerate().rev() {
+                rows.push(dataset::Row {
+                    iteration,
+                    episode,
+                    step: k as i64,
+                    x: vec![0.0; 3],
+                    u: vec![0.0],
+                    x_next: vec![0.0, *d, 0.0],
+                });
+            }
+        }
+        let e = endings(&rows, &task).expect("endings");
+        assert_eq!((e.successes, e.failures), (2, 2));
+        assert_eq!(e.first_within_median, 2.5);
+        assert!(
+            (e.final_median - 0.0375).abs() < 1e-12,
+            "{}",
+            e.final_median
+        );
+        assert!((e.final_p90 - (0.015 + 0.9 * 0.045)).abs() < 1e-12);
+        assert!(
+            (e.closest_median - 0.01).abs() < 1e-12,
+            "{}",
+            e.closest_median
+        );
+        assert_eq!((e.within_twice, e.left), (1, 1));
+        // A non-finite distance is no success.
+        rows[4].x_next[1] = f64::NAN; // (1, 0)'s last step
+        let e = endings(&rows, &task).expect("endings");
+        assert_eq!((e.successes, e.failures), (1, 3));
+        // No learning episodes, or another success test: none.
+        let initial: Vec<dataset::Row> =
+            rows.iter().filter(|r| r.iteration == 0).cloned().collect();
+        assert_eq!(endings(&initial, &task), None);
+        let survive = crate::task::TaskConfig {
+            success: Success::Survive,
+            ..task
+        };
+        assert_eq!(endings(&rows, &survive), None);
     }
 
     #[test]

@@ -179,22 +179,39 @@ impl TaskConfig {
     pub fn success(&self, x_final: &[f64], completed: bool) -> bool {
         match &self.success {
             Success::Survive => completed,
-            Success::PointsNear {
-                indices,
-                target,
-                radius,
-            } => indices.chunks(3).zip(target.chunks(3)).all(|(ix, t)| {
-                let d2: f64 = ix
-                    .iter()
-                    .zip(t)
-                    .map(|(&i, &ti)| {
-                        let d = x_final.get(i).copied().unwrap_or(f64::NAN) - ti;
-                        d * d
-                    })
-                    .sum();
-                d2.sqrt() <= *radius
-            }),
+            Success::PointsNear { radius, .. } => {
+                self.point_distance(x_final).is_some_and(|d| d <= *radius)
+            }
         }
+    }
+
+    /// For a `points_near` task, the distance that decides success: the largest of the
+    /// tracked points' distances to their targets in state `x`, m (NaN if a coordinate is
+    /// missing or not finite). None for other success tests.
+    pub fn point_distance(&self, x: &[f64]) -> Option<f64> {
+        let Success::PointsNear {
+            indices, target, ..
+        } = &self.success
+        else {
+            return None;
+        };
+        let mut worst = 0.0f64;
+        for (ix, t) in indices.chunks(3).zip(target.chunks(3)) {
+            let d2: f64 = ix
+                .iter()
+                .zip(t)
+                .map(|(&i, &ti)| {
+                    let d = x.get(i).copied().unwrap_or(f64::NAN) - ti;
+                    d * d
+                })
+                .sum();
+            let d = d2.sqrt();
+            if d.is_nan() {
+                return Some(f64::NAN);
+            }
+            worst = worst.max(d);
+        }
+        Some(worst)
     }
 
     /// Clamps an action to the bounds; a non-finite entry becomes the bound-clamped zero.
@@ -259,5 +276,26 @@ mod tests {
         };
         assert!(t.success(&[0.005, 0.005, 0.005], true));
         assert!(!t.success(&[0.01, 0.01, 0.0], true));
+        // Two points: the distance is the larger one's, and it decides success.
+        t.success = Success::PointsNear {
+            indices: vec![0, 1, 2, 3, 4, 5],
+            target: vec![0.0, 0.0, 0.0, 1.0, 1.0, 1.0],
+            radius: 0.01,
+        };
+        let x = [0.003, 0.004, 0.0, 1.0, 1.008, 1.006];
+        assert!((t.point_distance(&x).unwrap() - 0.01).abs() < 1e-12);
+        assert!(t.success(&x, true));
+        let far = [0.0, 0.0, 0.0, 1.0, 1.02, 1.0];
+        assert!((t.point_distance(&far).unwrap() - 0.02).abs() < 1e-12);
+        assert!(!t.success(&far, true));
+        let nan = [f64::NAN, 0.0, 0.0, 1.0, 1.0, 1.0];
+        assert!(t.point_distance(&nan).unwrap().is_nan());
+        assert!(!t.success(&nan, true));
+        assert!(
+            !t.success(&x[..4], true),
+            "a missing coordinate is no success"
+        );
+        t.success = Success::Survive;
+        assert_eq!(t.point_distance(&x), None);
     }
 }

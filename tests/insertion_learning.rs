@@ -132,4 +132,25 @@ fn insertion_cem_learns_in_a_ci_sized_run() {
         current < 0.6 * first,
         "no learning: summed errors of model 1 {first:.3e}, of each iteration's model {current:.3e}"
     );
+
+    // The report's endings agree with the run's own success count, and its summary
+    // shows them.
+    let config = mbmpc::config::load(&dir.join("config.toml"), &[])
+        .expect("config")
+        .config;
+    let endings = mbmpc::report::endings(&rows, &config.task).expect("endings");
+    let successes: f64 = iterations
+        .iter()
+        .map(|r| r[2].parse::<f64>().expect("successes"))
+        .sum();
+    assert_eq!(endings.successes as f64, successes);
+    assert_eq!(
+        endings.successes + endings.failures,
+        2 * ITERATIONS as usize
+    );
+    let summary = std::fs::read_to_string(dir.join("report/summary.md")).expect("summary.md");
+    assert!(
+        summary.contains("## How the learning episodes ended"),
+        "{summary}"
+    );
 }
