@@ -86,11 +86,18 @@ pub fn load_run(dir: &Path) -> Result<RunData, ReportError> {
     let endings = match &config {
         Some(cfg) if matches!(cfg.task.success, Success::PointsNear { .. }) => {
             let data = dir.join("dataset.csv");
-            if data.exists() {
-                let rows = dataset::read_rows(&data, cfg.state_dim(), cfg.action_dim())?;
-                endings(&rows, &cfg.task)
-            } else {
+            if !data.exists() {
                 None
+            } else {
+                // The endings are one section of the summary: a data set that cannot be
+                // read leaves them out (the episode figure, which needs it, reports it).
+                match dataset::read_rows(&data, cfg.state_dim(), cfg.action_dim()) {
+                    Ok(rows) => endings(&rows, &cfg.task),
+                    Err(e) => {
+                        eprintln!("report: {e}: the episode endings of this run are left out");
+                        None
+                    }
+                }
             }
         }
         _ => None,
@@ -1263,6 +1270,10 @@ fn quantile(v: &mut [f64], q: f64) -> f64 {
     v.sort_by(f64::total_cmp);
     let pos = q.clamp(0.0, 1.0) * (v.len() - 1) as f64;
     let (lo, hi) = (pos.floor() as usize, pos.ceil() as usize);
+    if v[lo] == v[hi] {
+        // Also two infinities, whose difference is NaN.
+        return v[lo];
+    }
     v[lo] + (v[hi] - v[lo]) * (pos - lo as f64)
 }
 
@@ -1593,10 +1604,15 @@ mod tests {
             e.closest_median
         );
         assert_eq!((e.within_twice, e.left), (1, 1));
-        // A non-finite distance is no success.
+        // A non-finite distance is no success, and counts as infinitely far.
         rows[4].x_next[1] = f64::NAN; // (1, 0)'s last step
         let e = endings(&rows, &task).expect("endings");
         assert_eq!((e.successes, e.failures), (1, 3));
+        assert!((e.final_median - 0.06).abs() < 1e-12, "{}", e.final_median);
+        assert_eq!(
+            quantile(&mut [f64::INFINITY, f64::INFINITY], 0.5),
+            f64::INFINITY
+        );
         // No learning episodes, or another success test: none.
         let initial: Vec<dataset::Row> =
             rows.iter().filter(|r| r.iteration == 0).cloned().collect();
