@@ -1304,7 +1304,9 @@ pub fn endings(rows: &[dataset::Row], task: &crate::task::TaskConfig) -> Option<
         let entered = steps.iter().position(|&(_, d)| within(d));
         if within(last) {
             successes += 1;
-            first.push(entered.map_or(f64::NAN, |i| (i + 1) as f64));
+            // After row `step`'s action the episode has taken step + 1 steps (a gap in
+            // the rows does not shift the count).
+            first.push(entered.map_or(f64::NAN, |i| (steps[i].0 + 1) as f64));
         } else {
             finals.push(if last.is_nan() { f64::INFINITY } else { last });
             closest.push(
@@ -1604,6 +1606,16 @@ mod tests {
             e.closest_median
         );
         assert_eq!((e.within_twice, e.left), (1, 1));
+        // A missing row does not shift the steps to enter: (1, 1) without its step 0.
+        let gap: Vec<dataset::Row> = rows
+            .iter()
+            .filter(|r| !(r.iteration == 1 && r.episode == 1 && r.step == 0))
+            .cloned()
+            .collect();
+        assert_eq!(
+            endings(&gap, &task).expect("endings").first_within_median,
+            2.5
+        );
         // A non-finite distance is no success, and counts as infinitely far.
         rows[4].x_next[1] = f64::NAN; // (1, 0)'s last step
         let e = endings(&rows, &task).expect("endings");
