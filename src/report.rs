@@ -1197,6 +1197,14 @@ pub fn learning_curve(rows: &[IterRow]) -> LearningCurve {
     }
 }
 
+/// A run's name in the tables: its directory's last component.
+fn run_name(run: &RunData) -> String {
+    run.dir.file_name().map_or_else(
+        || run.dir.display().to_string(),
+        |n| n.to_string_lossy().into_owned(),
+    )
+}
+
 /// The markdown section with every run's learning curve.
 fn curves_markdown(groups: &[(String, Vec<&RunData>)]) -> String {
     let mut md = String::from(
@@ -1215,10 +1223,7 @@ fn curves_markdown(groups: &[(String, Vec<&RunData>)]) -> String {
                 (Some(_), (_, 0)) => "(none after)".to_string(),
                 (Some(_), (k, n)) => format!("{k} of {n} ({:.0} %)", 100.0 * k as f64 / n as f64),
             };
-            let name = run.dir.file_name().map_or_else(
-                || run.dir.display().to_string(),
-                |n| n.to_string_lossy().into_owned(),
-            );
+            let name = run_name(run);
             let _ = writeln!(
                 md,
                 "| {label} | {name} | {} | {} / {} | {} | {after} | {} |",
@@ -1362,10 +1367,7 @@ fn endings_markdown(groups: &[(String, Vec<&RunData>)]) -> String {
         }
     };
     for (label, run, e) in rows {
-        let name = run.dir.file_name().map_or_else(
-            || run.dir.display().to_string(),
-            |n| n.to_string_lossy().into_owned(),
-        );
+        let name = run_name(run);
         let _ = writeln!(
             md,
             "| {label} | {name} | {} | {} | {} | {} / {} | {} | {} | {} |",
