@@ -1347,17 +1347,21 @@ fn endings_markdown(groups: &[(String, Vec<&RunData>)]) -> String {
     let Some((_, _, e0)) = rows.first() else {
         return String::new();
     };
+    let radius = if rows.iter().all(|(_, _, e)| e.radius == e0.radius) {
+        format!("at most {:.1} mm", e0.radius * 1e3)
+    } else {
+        "within each run's radius, given beside its name".to_string()
+    };
     let mut md = format!(
         "\n## How the learning episodes ended\n\n\
          Distance: the largest of the tracked points' distances to their targets (success: \
-         at most {:.1} mm after the last step). \"Steps to enter\": for the successes, the \
+         {radius} after the last step). \"Steps to enter\": for the successes, the \
          median number of steps until every point was first within that radius. \
          \"Closest\": for the failures, the median of their smallest distance over the \
          episode; \"left\": failures that were within the radius at some step and ended \
          outside it.\n\n\
          | method | run | successes | steps to enter | failures | final distance, median / 90 % (mm) | closest, median (mm) | within 2 × radius | left |\n\
          | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n",
-        e0.radius * 1e3
     );
     let mm = |v: f64| {
         if v.is_finite() {
@@ -1366,8 +1370,12 @@ fn endings_markdown(groups: &[(String, Vec<&RunData>)]) -> String {
             "–".to_string()
         }
     };
+    let mixed = rows.iter().any(|(_, _, e)| e.radius != e0.radius);
     for (label, run, e) in rows {
-        let name = run_name(run);
+        let mut name = run_name(run);
+        if mixed {
+            let _ = write!(name, " (radius {:.1} mm)", e.radius * 1e3);
+        }
         let _ = writeln!(
             md,
             "| {label} | {name} | {} | {} | {} | {} / {} | {} | {} | {} |",
@@ -1636,6 +1644,45 @@ mod tests {
             ..task
         };
         assert_eq!(endings(&rows, &survive), None);
+    }
+
+    /// The endings table states the radius once when every run shares it, else beside
+    /// each run's name; runs without endings are left out.
+    #[test]
+    fn endings_table_radius() {
+        let run = |dir: &str, radius: Option<f64>| RunData {
+            dir: PathBuf::from(dir),
+            label: "cem".into(),
+            config: None,
+            iterations: Vec::new(),
+            endings: radius.map(|radius| Endings {
+                radius,
+                successes: 3,
+                first_within_median: 40.0,
+                failures: 2,
+                final_median: 0.05,
+                final_p90: 0.07,
+                closest_median: 0.045,
+                within_twice: 0,
+                left: 0,
+            }),
+        };
+        let (a, b, c) = (run("a", Some(0.01)), run("b", Some(0.01)), run("c", None));
+        let md = endings_markdown(&[("cem".into(), vec![&a, &b, &c])]);
+        assert!(md.contains("at most 10.0 mm"), "{md}");
+        assert!(
+            md.contains("| cem | a | 3 | 40 | 2 | 50.0 / 70.0 | 45.0 | 0 | 0 |"),
+            "{md}"
+        );
+        assert!(!md.contains("| c |") && !md.contains("radius 10.0"), "{md}");
+        let wide = run("w", Some(0.02));
+        let md = endings_markdown(&[("cem".into(), vec![&a, &wide])]);
+        assert!(
+            md.contains("| a (radius 10.0 mm) |") && md.contains("| w (radius 20.0 mm) |"),
+            "{md}"
+        );
+        assert!(!md.contains("at most"), "{md}");
+        assert_eq!(endings_markdown(&[("cem".into(), vec![&c])]), "");
     }
 
     #[test]
