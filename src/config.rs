@@ -242,6 +242,10 @@ pub struct LcmConfig {
     /// The runner's timeout for one training run, s. Default 900.
     #[serde(default = "default_train_timeout_s")]
     pub train_timeout_s: f64,
+    /// The runner's wait for every process to report ready, the external plant's too
+    /// (`plant.external`), s. Default 30.
+    #[serde(default = "default_ready_timeout_s")]
+    pub ready_timeout_s: f64,
 }
 
 fn default_prefix() -> String {
@@ -259,6 +263,9 @@ fn default_episode_timeout_s() -> f64 {
 fn default_train_timeout_s() -> f64 {
     900.0
 }
+fn default_ready_timeout_s() -> f64 {
+    30.0
+}
 
 impl Default for LcmConfig {
     fn default() -> Self {
@@ -270,6 +277,7 @@ impl Default for LcmConfig {
             command_timeout_ms: default_command_timeout_ms(),
             episode_timeout_s: default_episode_timeout_s(),
             train_timeout_s: default_train_timeout_s(),
+            ready_timeout_s: default_ready_timeout_s(),
         }
     }
 }
@@ -363,7 +371,9 @@ pub fn load(path: &Path, overrides: &[String]) -> Result<Loaded, ConfigError> {
         .map(Path::to_path_buf)
         .unwrap_or_else(|| PathBuf::from("."));
     let base = std::fs::canonicalize(&base).unwrap_or(base);
-    config.plant.model = resolve_path(&base, &config.plant.model);
+    if !config.plant.model.as_os_str().is_empty() {
+        config.plant.model = resolve_path(&base, &config.plant.model);
+    }
     config
         .validate()
         .map_err(|(key, why)| ConfigError::Invalid {
@@ -465,6 +475,14 @@ impl Config {
         if m == 0 {
             return Err(("plant.actuators".into(), "at least one actuator".into()));
         }
+        if self.plant.model.as_os_str().is_empty() && !self.plant.external {
+            return Err((
+                "plant.model".into(),
+                "required: the plant's MJCF file (only a plant that is another process, \
+                 plant.external = true, may go without)"
+                    .into(),
+            ));
+        }
         self.task.validate(n, m)?;
         crate::cost::Cost::new(&self.cost, n, m)
             .map_err(|e| ("cost".to_string(), e.to_string()))?;
@@ -535,6 +553,16 @@ impl Config {
                 "episodes need at least one step".into(),
             ));
         }
+        for (key, v) in [
+            ("lcm.episode_timeout_s", self.lcm.episode_timeout_s),
+            ("lcm.train_timeout_s", self.lcm.train_timeout_s),
+            ("lcm.ready_timeout_s", self.lcm.ready_timeout_s),
+        ] {
+            // Also bounds what Duration::from_secs_f64 takes without panicking.
+            if !(v.is_finite() && v > 0.0 && v <= 1e9) {
+                return Err((key.into(), format!("{v} s: must be > 0 and finite")));
+            }
+        }
         if let Some(url) = &self.lcm.url {
             crate::lcm::transport::validate_url(url)
                 .map_err(|e| ("lcm.url".to_string(), e.to_string()))?;
@@ -575,5 +603,53 @@ mod tests {
         assert_eq!(v["a"]["d"].as_array().map(|a| a.len()), Some(2));
         assert!(apply_override(&mut v, "novalue").is_err());
         assert!(apply_override(&mut v, "a.b.c=1").is_err());
+    }
+
+    fn invalid_key(path: &Path, sets: &[&str]) -> Option<String> {
+        let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
+        match load(path, &sets) {
+            Err(ConfigError::Invalid { key, .. }) => Some(key),
+            Err(e) => panic!("not a validation error: {e}"),
+            Ok(_) => None,
+        }
+    }
+
+    #[test]
+    fn timeouts_must_be_positive_and_finite() {
+        let cfg = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/cartpole-cem.toml");
+        for key in [
+            "lcm.episode_timeout_s",
+            "lcm.train_timeout_s",
+            "lcm.ready_timeout_s",
+        ] {
+            for bad in ["-1.0", "0.0", "nan", "inf"] {
+                let set = format!("{key}={bad}");
+                assert_eq!(invalid_key(&cfg, &[&set]).as_deref(), Some(key), "{set}");
+            }
+            let set = format!("{key}=2.5");
+            assert_eq!(invalid_key(&cfg, &[&set]), None, "{set}");
+        }
+    }
+
+    #[test]
+    fn only_an_external_plant_may_go_without_its_model() {
+        let dir = tempfile::tempdir().unwrap();
+        let src = std::fs::read_to_string(
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/cartpole-cem.toml"),
+        )
+        .unwrap();
+        let model_line = src
+            .lines()
+            .find(|l| l.starts_with("model = "))
+            .expect("the config names its model");
+        let cfg = dir.path().join("no-model.toml");
+        std::fs::write(&cfg, src.replace(model_line, "")).unwrap();
+        assert_eq!(invalid_key(&cfg, &[]).as_deref(), Some("plant.model"));
+        let loaded = load(&cfg, &["plant.external=true".to_string()]).unwrap();
+        assert!(loaded.config.plant.external);
+        assert!(loaded.config.plant.model.as_os_str().is_empty());
+        // The simulator refuses such a config with the key's name, not MuJoCo's error.
+        let err = crate::sim::plant::Plant::load(&loaded.config.plant).unwrap_err();
+        assert!(err.to_string().contains("model"), "{err}");
     }
 }

@@ -282,7 +282,17 @@ struct Session {
     /// Set when another experiment was heard: the run then stops its own children
     /// without the shutdown message, which the other experiment's would take too.
     foreign: bool,
+    /// `plant.external`: the plant is not a child but a process of the user's, known
+    /// only by its heartbeats as process [`PLANT_ROLE`], from the pid first heard.
+    external_plant: bool,
+    plant_pid: Option<i32>,
 }
+
+/// The plant's role name in `process_status_t`, whoever drives the plant.
+const PLANT_ROLE: &str = "sim";
+
+/// How long a process may stay silent before the run calls it hung.
+const HUNG_AFTER: Duration = Duration::from_secs(15);
 
 /// `--record`: every message under the run's prefix, written as an LCM event log.
 struct Recorder {
@@ -314,12 +324,34 @@ impl Session {
         self.lcm.handle_timeout(dt)?;
         self.lcm.drain()?;
         while let Some(s) = self.statuses.pop() {
-            if !self.own_pids.contains(&s.pid) {
+            let plant = self.external_plant
+                && s.process == PLANT_ROLE
+                && self.plant_pid.is_none_or(|p| p == s.pid);
+            if !plant && !self.own_pids.contains(&s.pid) {
                 self.foreign = true;
                 bail!(
                     "{}",
                     in_use_message(&self.config, &format!("{} (pid {})", s.process, s.pid))
                 );
+            }
+            if plant {
+                self.plant_pid = Some(s.pid);
+                match s.state {
+                    process_status_t::STATE_EXITING => bail!(
+                        "the external plant (process {PLANT_ROLE}, pid {}) exited in the middle \
+                         of the run; start it again and continue with mbmpc run --resume {}",
+                        s.pid,
+                        self.dir.display()
+                    ),
+                    process_status_t::STATE_ERROR => bail!(
+                        "the external plant (process {PLANT_ROLE}, pid {}) stopped: {}; \
+                         continue with mbmpc run --resume {} once it is back",
+                        s.pid,
+                        s.message,
+                        self.dir.display()
+                    ),
+                    _ => {}
+                }
             }
             if s.state == process_status_t::STATE_ERROR {
                 let log = self.dir.join("logs").join(format!("{}.log", s.process));
@@ -342,6 +374,20 @@ impl Session {
         if let Some(r) = self.recorder.as_mut() {
             r.save()?;
         }
+        if self.external_plant {
+            if let Some(seen) = self.last_seen.get(PLANT_ROLE) {
+                if seen.elapsed() > HUNG_AFTER {
+                    bail!(
+                        "the external plant (process {PLANT_ROLE}, pid {}) is hung: no \
+                         heartbeat for {:.0} s; continue with mbmpc run --resume {} once it \
+                         is back",
+                        self.plant_pid.unwrap_or(0),
+                        seen.elapsed().as_secs_f64(),
+                        self.dir.display()
+                    );
+                }
+            }
+        }
         for child in &mut self.children {
             if let Some(status) = child.exited() {
                 bail!(
@@ -352,7 +398,7 @@ impl Session {
                 );
             }
             if let Some(seen) = self.last_seen.get(&child.name) {
-                if seen.elapsed() > Duration::from_secs(15) {
+                if seen.elapsed() > HUNG_AFTER {
                     bail!(
                         "{} is hung: no heartbeat for {:.0} s (log {})",
                         child.name,
@@ -375,8 +421,24 @@ impl Session {
                 .filter(|c| !self.last_seen.contains_key(&c.name))
                 .map(|c| c.name.as_str())
                 .collect();
-            if missing.is_empty() {
+            let no_plant = self.external_plant && !self.last_seen.contains_key(PLANT_ROLE);
+            if missing.is_empty() && !no_plant {
                 return Ok(());
+            }
+            if Instant::now() > deadline && no_plant {
+                bail!(
+                    "no plant on this run's channels after {} s (lcm.url {}, lcm.prefix \"{}\"): \
+                     with plant.external = true the run does not start one. Start the robot's \
+                     bridge, or mbmpc sim {}, on those channels first (docs/robot.md)",
+                    timeout.as_secs_f64(),
+                    self.config
+                        .lcm
+                        .url
+                        .as_deref()
+                        .unwrap_or(crate::lcm::transport::DEFAULT_URL),
+                    self.config.lcm.prefix,
+                    self.dir.join("config.toml").display()
+                );
             }
             if Instant::now() > deadline {
                 bail!(
@@ -811,12 +873,21 @@ fn check_channels_free(cfg: &Config) -> Result<()> {
     while Instant::now() < deadline {
         lcm.handle_timeout(Duration::from_millis(50))?;
         lcm.drain()?;
-        if let Some(m) = traffic.pop() {
-            let heard = match process_status_t::decode(&m.data) {
-                Ok(st) if m.channel == ch.process => {
-                    format!("{} (pid {}) on {}", st.process, st.pid, m.channel)
-                }
-                _ => format!("a message on {}", m.channel),
+        while let Some(m) = traffic.pop() {
+            let status = (m.channel == ch.process)
+                .then(|| process_status_t::decode(&m.data).ok())
+                .flatten();
+            // An external plant is on these channels before the run: its heartbeats,
+            // and states it may still re-send from an episode it was in.
+            let plant = cfg.plant.external
+                && (m.channel == ch.state
+                    || status.as_ref().is_some_and(|st| st.process == PLANT_ROLE));
+            if plant {
+                continue;
+            }
+            let heard = match status {
+                Some(st) => format!("{} (pid {}) on {}", st.process, st.pid, m.channel),
+                None => format!("a message on {}", m.channel),
             };
             bail!("{}", in_use_message(cfg, &heard));
         }
@@ -848,7 +919,18 @@ fn execute(cfg: Config, dir: PathBuf, point: ResumePoint, opts: &RunOptions) -> 
     let commands = lcm.subscribe_with_capacity::<robot_command_t>(&ch.command, 1000)?;
     let cfg_arg = cfg_path.display().to_string();
     let mut children = Vec::new();
-    for role in ["sim", "log", "control"] {
+    let roles: &[&str] = if cfg.plant.external {
+        if !opts.quiet {
+            println!(
+                "plant: external, process {PLANT_ROLE} on lcm.url {url}, lcm.prefix \"{}\"",
+                cfg.lcm.prefix
+            );
+        }
+        &["log", "control"]
+    } else {
+        &[PLANT_ROLE, "log", "control"]
+    };
+    for &role in roles {
         let mut args = vec![role.to_string(), cfg_arg.clone()];
         if role == "log" {
             args.push("--out".into());
@@ -882,6 +964,8 @@ fn execute(cfg: Config, dir: PathBuf, point: ResumePoint, opts: &RunOptions) -> 
         recorder,
         own_pids,
         foreign: false,
+        external_plant: cfg.plant.external,
+        plant_pid: None,
     };
     let result = run_loop(&mut s, opts, point);
     s.progress.finish();
@@ -936,7 +1020,7 @@ fn run_loop(
     opts: &RunOptions,
     point: ResumePoint,
 ) -> Result<(usize, Vec<IterationSummary>)> {
-    s.wait_ready(Duration::from_secs(30))?;
+    s.wait_ready(Duration::from_secs_f64(s.config.lcm.ready_timeout_s))?;
     let cfg = s.config.clone();
     let started = Instant::now();
     let mut initial_successes = point.initial_successes;

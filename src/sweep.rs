@@ -152,8 +152,30 @@ fn shell_line(args: &[String]) -> String {
     s
 }
 
+/// Fails on a config (with the sweep's `--set`s) that does not load, or whose plant is
+/// external (`plant.external`): a sweep gives every run channels of its own, where no
+/// plant of the user's is.
+fn check_configs(opts: &SweepOptions) -> Result<()> {
+    for config in &opts.configs {
+        if crate::config::load(config, &opts.sets)?
+            .config
+            .plant
+            .external
+        {
+            bail!(
+                "{}: plant.external = true: a sweep gives every run channels of its own, \
+                 where no plant of the user's is; run such a config with mbmpc run, one \
+                 run at a time",
+                config.display()
+            );
+        }
+    }
+    Ok(())
+}
+
 /// Runs the sweep.
 pub fn sweep(opts: &SweepOptions) -> Result<SweepSummary> {
+    check_configs(opts)?;
     let out = opts
         .out
         .clone()

@@ -20,6 +20,7 @@ fn config() -> PlantConfig {
         initial_qpos: None,
         initial_qvel: None,
         initial_noise: Noise::Uniform(0.01),
+        external: false,
     }
 }
 
@@ -290,6 +291,7 @@ fn ball_and_free_joints_are_rejected_as_state_joints() {
         initial_qpos: None,
         initial_qvel: None,
         initial_noise: Noise::Uniform(0.0),
+        external: false,
     };
     let err = Plant::load(&cfg).expect_err("ball joint");
     assert!(matches!(err, PlantError::UnsupportedJoint { .. }), "{err}");

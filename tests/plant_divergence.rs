@@ -31,6 +31,7 @@ fn divergence_is_reported() {
         initial_qpos: None,
         initial_qvel: None,
         initial_noise: Noise::Uniform(0.0),
+        external: false,
     };
     let mut p = Plant::load(&cfg).expect("loads");
     p.reset(0);

@@ -33,6 +33,7 @@ fn config(file: &str) -> PlantConfig {
         initial_qpos: None,
         initial_qvel: None,
         initial_noise: Noise::Uniform(0.0),
+        external: false,
     }
 }
 

@@ -19,8 +19,15 @@ const SUBSTEP_TOLERANCE: f64 = 1e-6;
 #[serde(deny_unknown_fields)]
 pub struct PlantConfig {
     /// MJCF file. A relative path is relative to the config file: call
-    /// [`PlantConfig::resolve`] with that file's directory. Required.
+    /// [`PlantConfig::resolve`] with that file's directory. Required, unless `external`.
+    #[serde(default)]
     pub model: PathBuf,
+    /// The plant is a process of the user's, not one `mbmpc run` starts: a real robot's
+    /// bridge, or `mbmpc sim` started by hand (on another machine, say). It speaks the
+    /// step protocol on the run's channels and sends `PROCESS_STATUS` heartbeats as
+    /// process `sim` (docs/robot.md). `model` may then be left out. Default false.
+    #[serde(default)]
+    pub external: bool,
     /// Joints whose positions and velocities make the state, in order (hinge or slide,
     /// one dof each). Required.
     pub joints: Vec<String>,
@@ -72,7 +79,7 @@ impl PlantConfig {
     /// Returns the config with a relative `model` path made relative to `base_dir` (the
     /// directory of the config file it was read from).
     pub fn resolve(mut self, base_dir: &Path) -> Self {
-        if self.model.is_relative() {
+        if self.model.is_relative() && !self.model.as_os_str().is_empty() {
             self.model = base_dir.join(&self.model);
         }
         self
@@ -230,6 +237,15 @@ impl Plant {
     /// timestep; a per-joint vector has the wrong length.
     pub fn load(cfg: &PlantConfig) -> Result<Plant, PlantError> {
         let path = cfg.model.clone();
+        if path.as_os_str().is_empty() {
+            return Err(PlantError::Config {
+                field: "model",
+                problem: "is not set: the simulator needs the MJCF file (only a config \
+                          with plant.external = true, whose plant is another process, \
+                          may leave it out)"
+                    .into(),
+            });
+        }
         // MuJoCo's loader panics on a NUL in the path; reject it first.
         if path.to_string_lossy().contains('\0') {
             return Err(PlantError::Load {
