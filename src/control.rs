@@ -16,6 +16,21 @@ use crate::proc::{self, Heartbeat};
 
 /// The model's state vector of a state message, or why it does not fit the task.
 pub fn state_vector(msg: &robot_state_t, joints: usize, points: usize) -> Result<Vec<f64>, String> {
+    check_shape(msg, joints, points)?;
+    let mut x = Vec::with_capacity(2 * joints + 6 * points);
+    x.extend_from_slice(&msg.joint_position);
+    x.extend_from_slice(&msg.joint_velocity);
+    for p in &msg.point_position {
+        x.extend_from_slice(p);
+    }
+    for p in &msg.point_velocity {
+        x.extend_from_slice(p);
+    }
+    Ok(x)
+}
+
+/// Whether a state message has the task's `joints` and `points`, or why not.
+pub fn check_shape(msg: &robot_state_t, joints: usize, points: usize) -> Result<(), String> {
     if msg.joint_position.len() != joints || msg.joint_velocity.len() != joints {
         return Err(format!(
             "state has {} joints, the task {joints}",
@@ -28,16 +43,7 @@ pub fn state_vector(msg: &robot_state_t, joints: usize, points: usize) -> Result
             msg.point_position.len()
         ));
     }
-    let mut x = Vec::with_capacity(2 * joints + 6 * points);
-    x.extend_from_slice(&msg.joint_position);
-    x.extend_from_slice(&msg.joint_velocity);
-    for p in &msg.point_position {
-        x.extend_from_slice(p);
-    }
-    for p in &msg.point_velocity {
-        x.extend_from_slice(p);
-    }
-    Ok(x)
+    Ok(())
 }
 
 /// Loads and checks a model file for the controller; the error says why it was refused.

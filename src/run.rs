@@ -30,6 +30,7 @@ use crate::lcm::transport::{Inbox, Lcm, RawMessage};
 use crate::lcm::LcmMessage;
 use crate::msg::{
     episode_control_t, episode_report_t, model_update_t, process_status_t, robot_command_t,
+    robot_state_t,
 };
 use crate::proc;
 use crate::record::EventLogWriter;
@@ -270,6 +271,8 @@ struct Session {
     statuses: Inbox<process_status_t>,
     model_statuses: Inbox<model_update_t>,
     commands: Inbox<robot_command_t>,
+    /// The plant's states, checked against the config's joints and points.
+    states: Inbox<robot_state_t>,
     last_seen: HashMap<String, Instant>,
     compute_us: Vec<i64>,
     progress: Progress,
@@ -363,6 +366,21 @@ impl Session {
                 );
             }
             self.last_seen.insert(s.process.clone(), Instant::now());
+        }
+        while let Some(st) = self.states.pop() {
+            let (joints, points) = (&self.config.plant.joints, &self.config.plant.points);
+            if let Err(why) = crate::control::check_shape(&st, joints.len(), points.len()) {
+                bail!(
+                    "the plant's states do not fit the config: {why} (iteration {} episode {} \
+                     seq {}). plant.joints names {} {joints:?} and plant.points {} \
+                     {points:?}: a plant publishes exactly those, in that order (docs/robot.md)",
+                    st.iteration,
+                    st.episode,
+                    st.seq,
+                    joints.len(),
+                    points.len()
+                );
+            }
         }
         while let Some(c) = self.commands.pop() {
             if c.policy == PolicyKind::Mpc.code() {
@@ -501,8 +519,19 @@ impl Session {
                 }
             }
             if Instant::now() > deadline {
+                let malformed = match self.states.dropped() {
+                    0 => String::new(),
+                    n => format!(
+                        "; {n} messages on {} were not robot_state_t ({}): a plant built from \
+                         other lcmtypes?",
+                        ch.state,
+                        self.states
+                            .last_decode_error()
+                            .map_or_else(String::new, |e| e.to_string())
+                    ),
+                };
                 bail!(
-                    "iteration {iteration} episode {episode}: no episode report within {} s (logs in {})",
+                    "iteration {iteration} episode {episode}: no episode report within {} s{malformed} (logs in {})",
                     timeout.as_secs(),
                     self.dir.join("logs").display()
                 );
@@ -917,6 +946,7 @@ fn execute(cfg: Config, dir: PathBuf, point: ResumePoint, opts: &RunOptions) -> 
     let statuses = lcm.subscribe_with_capacity::<process_status_t>(&ch.process, 200)?;
     let model_statuses = lcm.subscribe::<model_update_t>(&ch.model_status)?;
     let commands = lcm.subscribe_with_capacity::<robot_command_t>(&ch.command, 1000)?;
+    let states = lcm.subscribe_with_capacity::<robot_state_t>(&ch.state, 1000)?;
     let cfg_arg = cfg_path.display().to_string();
     let mut children = Vec::new();
     let roles: &[&str] = if cfg.plant.external {
@@ -957,6 +987,7 @@ fn execute(cfg: Config, dir: PathBuf, point: ResumePoint, opts: &RunOptions) -> 
         statuses,
         model_statuses,
         commands,
+        states,
         last_seen: HashMap::new(),
         compute_us: Vec::new(),
         progress: Progress::new(&cfg, opts, point),

@@ -184,6 +184,77 @@ fn a_plant_that_exits_stops_the_run_and_resume_continues_it() {
     assert!(sim.wait_timeout(Duration::from_secs(10)).is_some());
 }
 
+/// A plant whose states do not have the config's joints stops the run at its first
+/// state, with a message that says what the config names and what the plant sent,
+/// instead of an episode timeout.
+#[test]
+fn a_plant_of_another_shape_stops_the_run_at_once() {
+    let tmp = tempfile::tempdir().unwrap();
+    let src = read(&config());
+    let three = src.replace(
+        "joints = [\"slider\", \"hinge\"]",
+        "joints = [\"slider\", \"hinge\", \"wrist\"]",
+    );
+    assert_ne!(three, src, "the smoke config's joints line");
+    // No MJCF: the run does not need one when the plant is external.
+    let model_line = src.lines().find(|l| l.starts_with("model = ")).unwrap();
+    let cfg = tmp.path().join("three-joints.toml");
+    std::fs::write(&cfg, three.replace(model_line, "")).unwrap();
+    let url = unique_lcm_url();
+    let _sim = plant(&url);
+    let dir = tmp.path().join("run");
+    let mut cmd = common::mbmpc_run(&cfg, &dir, &url);
+    cmd.args(["--set", "plant.external=true"]);
+    let mut run = ChildGuard::spawn("run", cmd).unwrap();
+    let log = failure_log(
+        &mut run,
+        Duration::from_secs(15),
+        "the run did not stop on the plant's shape",
+    );
+    assert!(
+        log.contains("the plant's states do not fit the config")
+            && log.contains("state has 2 joints, the task 3")
+            && log.contains("wrist"),
+        "{log}"
+    );
+}
+
+/// A "plant" that sends heartbeats but, on STATE, bytes that are no robot_state_t (a
+/// plant built from other lcmtypes): the run's episode timeout says so.
+#[test]
+fn undecodable_states_are_named_in_the_episode_timeout() {
+    use mbmpc::lcm::Lcm;
+    use mbmpc::msg::process_status_t;
+    let tmp = tempfile::tempdir().unwrap();
+    let url = unique_lcm_url();
+    let dir = tmp.path().join("run");
+    let mut cmd = run_cmd(&dir, &url, 3, true);
+    cmd.args(["--set", "lcm.episode_timeout_s=3"]);
+    let mut run = ChildGuard::spawn("run", cmd).unwrap();
+    let lcm = Lcm::new(Some(&url)).unwrap();
+    let beat = process_status_t {
+        utime: 0,
+        process: "sim".into(),
+        pid: std::process::id() as i32,
+        state: process_status_t::STATE_READY,
+        message: String::new(),
+    };
+    let stopped = wait_until(Duration::from_secs(30), || {
+        lcm.publish("MBMPC_PROCESS_STATUS", &beat).unwrap();
+        lcm.publish_raw("MBMPC_STATE", &[0u8; 40]).unwrap();
+        std::thread::sleep(Duration::from_millis(50));
+        run.try_wait().is_some()
+    });
+    assert!(stopped, "the run did not stop:\n{}", run.log_report());
+    let log = failure_log(&mut run, Duration::from_secs(1), "the run did not fail");
+    assert!(
+        log.contains("no episode report within 3 s")
+            && log.contains("were not robot_state_t")
+            && log.contains("MBMPC_STATE"),
+        "{log}"
+    );
+}
+
 /// lcm-gen's Python types of `lcmtypes/` in `dir`.
 fn python_types(dir: &Path) {
     let mut files: Vec<PathBuf> = std::fs::read_dir(repo().join("lcmtypes"))
