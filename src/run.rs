@@ -1199,6 +1199,27 @@ pub fn utc_stamp() -> String {
 /// counts control steps (the planned steps of every episode of the run), so its rate
 /// is steps per second and its ETA covers the episodes still to run (training time
 /// shows up as a lower rate).
+/// What went wrong on the bus or at the plant in an episode, for a warning line: the
+/// plant's faults (commands not applied) and deadline misses, and the logger's gaps,
+/// duplicates and dropped messages; `None` when nothing did.
+fn episode_troubles(r: &episode_report_t) -> Option<String> {
+    let parts: Vec<String> = [
+        (
+            i64::from(r.faults),
+            "commands not applied (late, stale or malformed: zero torque instead)",
+        ),
+        (i64::from(r.deadline_misses), "deadline misses at the plant"),
+        (i64::from(r.gaps), "steps missing from the data (gaps)"),
+        (i64::from(r.duplicates), "duplicate messages"),
+        (i64::from(r.dropped), "malformed messages dropped"),
+    ]
+    .into_iter()
+    .filter(|&(n, _)| n > 0)
+    .map(|(n, what)| format!("{n} {what}"))
+    .collect();
+    (!parts.is_empty()).then(|| parts.join(", "))
+}
+
 struct Progress {
     mode: ProgressMode,
     verbose: bool,
@@ -1302,6 +1323,12 @@ impl Progress {
     }
 
     fn episode_end(&mut self, r: &episode_report_t, planned: usize) {
+        if let Some(what) = episode_troubles(r) {
+            self.warn(&format!(
+                "mbmpc run: warning: iteration {} episode {}: {what} (episodes.csv)",
+                r.iteration, r.episode
+            ));
+        }
         self.done += planned as u64;
         self.current_steps = 0;
         if let ProgressMode::Bar(b) = &self.mode {
@@ -1350,6 +1377,14 @@ impl Progress {
         match &self.mode {
             ProgressMode::Bar(b) => b.suspend(|| println!("{line}")),
             _ => println!("{line}"),
+        }
+    }
+
+    /// A line on stderr, even with `--quiet` (above the bar when there is one).
+    fn warn(&self, line: &str) {
+        match &self.mode {
+            ProgressMode::Bar(b) => b.suspend(|| eprintln!("{line}")),
+            _ => eprintln!("{line}"),
         }
     }
 

@@ -153,6 +153,43 @@ fn realtime_run_completes() {
     assert_eq!(fields[12], "0", "no gaps: {last}");
 }
 
+/// A real-time run whose commands are always too old to apply (a timeout of 1 ms, the
+/// command arriving after the plant's tick) completes, every step at zero torque, and
+/// says so for each episode on stderr, --quiet or not, beside episodes.csv's counts.
+#[test]
+fn realtime_faults_are_reported_as_they_happen() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("run");
+    let cmd = run_cmd(
+        &out,
+        &[
+            "lcm.mode=realtime".into(),
+            "lcm.command_timeout_ms=1".into(),
+            "initial.episodes=3".into(),
+            "initial.steps=10".into(),
+            "experiment.iterations=1".into(),
+            "experiment.episodes=1".into(),
+            "task.steps=10".into(),
+        ],
+    );
+    let mut run = ChildGuard::spawn("run", cmd).unwrap();
+    if let Err(e) = run.expect_success(Duration::from_secs(60)) {
+        panic!("{e}\n{}", run.log_report());
+    }
+    let log = run.log();
+    let text = std::fs::read_to_string(out.join("episodes.csv")).unwrap();
+    for line in text.lines().skip(1) {
+        let f: Vec<&str> = line.split(',').collect();
+        let faults: i32 = f[10].parse().unwrap();
+        assert!(faults > 0, "no command applied in time: {line}");
+        let warning = format!(
+            "warning: iteration {} episode {}: {faults} commands not applied",
+            f[0], f[1]
+        );
+        assert!(log.contains(&warning), "{warning}\n{log}");
+    }
+}
+
 /// The controller refuses a model file that does not fit the task, keeps running and
 /// says why on MODEL_STATUS.
 #[test]
