@@ -1208,14 +1208,14 @@ fn episode_troubles(r: &episode_report_t) -> Option<String> {
             i64::from(r.faults),
             "commands not applied (late, stale or malformed: zero torque instead)",
         ),
-        (i64::from(r.deadline_misses), "deadline misses at the plant"),
+        (i64::from(r.deadline_misses), "deadline missed at the plant"),
         (i64::from(r.gaps), "steps missing from the data (gaps)"),
         (i64::from(r.duplicates), "duplicate messages"),
         (i64::from(r.dropped), "malformed messages dropped"),
     ]
     .into_iter()
     .filter(|&(n, _)| n > 0)
-    .map(|(n, what)| format!("{n} {what}"))
+    .map(|(n, what)| format!("{what}: {n}"))
     .collect();
     (!parts.is_empty()).then(|| parts.join(", "))
 }

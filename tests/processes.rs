@@ -183,7 +183,8 @@ fn realtime_faults_are_reported_as_they_happen() {
         let faults: i32 = f[10].parse().unwrap();
         assert!(faults > 0, "no command applied in time: {line}");
         let warning = format!(
-            "warning: iteration {} episode {}: {faults} commands not applied",
+            "warning: iteration {} episode {}: commands not applied (late, stale or \
+             malformed: zero torque instead): {faults}",
             f[0], f[1]
         );
         assert!(log.contains(&warning), "{warning}\n{log}");
