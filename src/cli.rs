@@ -97,6 +97,36 @@ pub enum Cmd {
         #[arg(long)]
         label: Option<String>,
     },
+    /// Plays the learned skill: episodes of MPC over a run's model, without exploration
+    /// or learning, in a directory of their own (RUN/play-<UTC time>/ by default).
+    Play {
+        /// The run directory: its config.toml and, by default, its newest model.
+        run: PathBuf,
+        /// Episodes to play.
+        #[arg(long, short = 'n', default_value_t = 10)]
+        episodes: usize,
+        /// The model file instead of the run's newest (an ensemble's members beside it).
+        #[arg(long)]
+        model: Option<PathBuf>,
+        /// Keep the run's epsilon-greedy exploration (default: every step the planner's).
+        #[arg(long)]
+        explore: bool,
+        /// Where the episodes go. Default RUN/play-<UTC time>.
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Overrides of the run's config (lcm.url, plant.external, lcm.mode, ...).
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        sets: Vec<String>,
+        /// No progress bar (errors and the summary only).
+        #[arg(long, short)]
+        quiet: bool,
+        /// Also a line per episode.
+        #[arg(long, short, conflicts_with = "quiet")]
+        verbose: bool,
+        /// Also write all LCM traffic to DIR/traffic.lcmlog.
+        #[arg(long)]
+        record: bool,
+    },
     /// Figures and comparison tables from run directories (DIR/report/ for one run).
     Report {
         #[arg(required = true)]
@@ -242,6 +272,50 @@ pub fn main_result(cli: Cli) -> Result<()> {
                     crate::run::run(&c, &opts).map(|_| ())
                 }
             }
+        }
+        Cmd::Play {
+            run,
+            episodes,
+            model,
+            explore,
+            out,
+            sets,
+            quiet,
+            verbose,
+            record,
+        } => {
+            let opts = crate::play::PlayOptions {
+                run,
+                model,
+                episodes,
+                explore,
+                run_opts: crate::run::RunOptions {
+                    out,
+                    sets,
+                    quiet,
+                    verbose,
+                    record,
+                    report: false,
+                    label: None,
+                },
+            };
+            let s = crate::play::play(&opts)?;
+            println!(
+                "play: {}/{} successes with {} (epsilon {}); state cost {:.4e}, input cost {:.4e} \
+                 per episode; compute {:.2} ms per step, {:.2} at most; {} faults; {:.1} s",
+                s.successes,
+                s.episodes,
+                s.model.display(),
+                s.epsilon,
+                s.state_cost_mean,
+                s.input_cost_mean,
+                s.compute_ms_mean,
+                s.compute_ms_max,
+                s.faults,
+                s.seconds
+            );
+            println!("episodes: {}", s.dir.join("episodes.csv").display());
+            Ok(())
         }
         Cmd::Report { dirs, out } => {
             let r = crate::report::report(&dirs, out.as_deref())?;

@@ -18,6 +18,7 @@ pub mod logger;
 pub mod model;
 pub mod msg;
 pub mod planner;
+pub mod play;
 pub mod proc;
 pub mod record;
 pub mod report;

@@ -262,7 +262,7 @@ fn episode_model_path(dir: &Path, iteration: i32, episode: i32) -> PathBuf {
 }
 
 /// The runner's view of the children and the bus.
-struct Session {
+pub(crate) struct Session {
     lcm: Lcm,
     config: Config,
     dir: PathBuf,
@@ -274,8 +274,8 @@ struct Session {
     /// The plant's states, checked against the config's joints and points.
     states: Inbox<robot_state_t>,
     last_seen: HashMap<String, Instant>,
-    compute_us: Vec<i64>,
-    progress: Progress,
+    pub(crate) compute_us: Vec<i64>,
+    pub(crate) progress: Progress,
     /// Commands seen in the current episode (live progress).
     episode_commands: usize,
     recorder: Option<Recorder>,
@@ -429,6 +429,11 @@ impl Session {
         Ok(())
     }
 
+    /// Waits `lcm.ready_timeout_s` for every process ([`Session::wait_ready`]).
+    pub(crate) fn ready(&mut self) -> Result<()> {
+        self.wait_ready(Duration::from_secs_f64(self.config.lcm.ready_timeout_s))
+    }
+
     fn wait_ready(&mut self, timeout: Duration) -> Result<()> {
         let deadline = Instant::now() + timeout;
         loop {
@@ -470,7 +475,7 @@ impl Session {
     }
 
     /// Runs one episode and returns the logger's report.
-    fn episode(
+    pub(crate) fn episode(
         &mut self,
         iteration: i32,
         episode: i32,
@@ -595,7 +600,14 @@ impl Session {
             }
         }
         let seconds = started.elapsed().as_secs_f64();
-        let want = std::fs::canonicalize(&model).unwrap_or(model.clone());
+        let s = self.confirm_model(&model)?;
+        Ok((s.train_loss, s.val_loss, s.samples, seconds))
+    }
+
+    /// Waits until the controller says it loaded the model file `model` (MODEL_STATUS
+    /// accepted); its rejection is an error.
+    fn confirm_model(&mut self, model: &Path) -> Result<model_update_t> {
+        let want = std::fs::canonicalize(model).unwrap_or(model.to_path_buf());
         let deadline = Instant::now() + Duration::from_secs(60);
         loop {
             self.pump(Duration::from_millis(20))?;
@@ -606,7 +618,7 @@ impl Session {
                 if s.status == model_update_t::STATUS_REJECTED {
                     bail!("the controller rejected {}: {}", s.model_path, s.message);
                 }
-                return Ok((s.train_loss, s.val_loss, s.samples, seconds));
+                return Ok(s);
             }
             if Instant::now() > deadline {
                 bail!(
@@ -616,6 +628,26 @@ impl Session {
                 );
             }
         }
+    }
+
+    /// Hands the controller an existing model file (as the trainer does a new one) and
+    /// waits until it has loaded it.
+    pub(crate) fn use_model(&mut self, model: &Path, iteration: i32) -> Result<()> {
+        let abs =
+            std::fs::canonicalize(model).with_context(|| format!("model {}", model.display()))?;
+        let msg = model_update_t {
+            utime: proc::now_us(),
+            iteration,
+            model_path: abs.display().to_string(),
+            content_hash: crate::model::file_sha256(&abs)?,
+            samples: 0,
+            train_loss: f64::NAN,
+            val_loss: f64::NAN,
+            status: model_update_t::STATUS_NEW,
+            message: String::new(),
+        };
+        self.lcm.publish(&self.config.lcm.channels().model, &msg)?;
+        self.confirm_model(&abs).map(|_| ())
     }
 }
 
@@ -643,13 +675,7 @@ impl ResumePoint {
 pub fn run(config_path: &Path, opts: &RunOptions) -> Result<RunSummary> {
     let loaded = config::load(config_path, &opts.sets)?;
     let mut cfg = loaded.config;
-    let url = cfg
-        .lcm
-        .url
-        .clone()
-        .or_else(|| std::env::var("LCM_DEFAULT_URL").ok())
-        .unwrap_or_else(|| crate::lcm::transport::DEFAULT_URL.to_string());
-    cfg.lcm.url = Some(url);
+    default_url(&mut cfg);
     cfg.validate()
         .map_err(|(k, w)| anyhow!("config {}: key `{k}`: {w}", config_path.display()))?;
     let dir = opts.out.clone().unwrap_or_else(|| {
@@ -680,6 +706,17 @@ pub fn run(config_path: &Path, opts: &RunOptions) -> Result<RunSummary> {
     execute(cfg, dir, ResumePoint::FRESH, opts)
 }
 
+/// Sets `lcm.url`, when the config has none, to `LCM_DEFAULT_URL` or LCM's default, so
+/// that every child and the run's own config.toml name the same one.
+pub(crate) fn default_url(cfg: &mut Config) {
+    if cfg.lcm.url.is_none() {
+        cfg.lcm.url = Some(
+            std::env::var("LCM_DEFAULT_URL")
+                .unwrap_or_else(|_| crate::lcm::transport::DEFAULT_URL.to_string()),
+        );
+    }
+}
+
 /// Continues the run in `dir` after its last fully completed iteration (see
 /// [`prepare_resume`]). `opts.sets` are applied to the run's config.toml (meant for
 /// `lcm.*`: other changes make the run a different experiment).
@@ -694,12 +731,7 @@ pub fn resume(dir: &Path, opts: &RunOptions) -> Result<RunSummary> {
         );
     }
     let mut cfg = config::load(&cfg_path, &opts.sets)?.config;
-    if cfg.lcm.url.is_none() {
-        cfg.lcm.url = Some(
-            std::env::var("LCM_DEFAULT_URL")
-                .unwrap_or_else(|_| crate::lcm::transport::DEFAULT_URL.to_string()),
-        );
-    }
+    default_url(&mut cfg);
     check_channels_free(&cfg)?;
     if !opts.sets.is_empty() {
         config::write_resolved(&cfg, &cfg_path)?;
@@ -726,7 +758,7 @@ pub fn resume(dir: &Path, opts: &RunOptions) -> Result<RunSummary> {
 
 /// Appends this machine to `dir/host.toml` ([`crate::host`]); a problem with that file is
 /// printed, not fatal: it describes the run and holds none of its data.
-fn record_host(dir: &Path) {
+pub(crate) fn record_host(dir: &Path) {
     match crate::host::record(dir, crate::host::this_host()) {
         Ok(None) => {}
         Ok(Some(warning)) => eprintln!("mbmpc run: warning: {warning}"),
@@ -893,7 +925,7 @@ fn in_use_message(cfg: &Config, heard: &str) -> String {
 /// other's states, log each other's transitions and take each other's shutdown. Listens
 /// for [`LISTEN_BEFORE_START`]; a run that starts at the same moment is caught later, by
 /// the foreign pids of its heartbeats ([`Session::pump`]).
-fn check_channels_free(cfg: &Config) -> Result<()> {
+pub(crate) fn check_channels_free(cfg: &Config) -> Result<()> {
     let url = cfg.lcm.url.clone().unwrap_or_default();
     let mut lcm = Lcm::new(Some(&url))?;
     let ch = cfg.lcm.channels();
@@ -926,6 +958,35 @@ fn check_channels_free(cfg: &Config) -> Result<()> {
 
 /// Starts the children and runs the loop from `point`; writes the report at the end.
 fn execute(cfg: Config, dir: PathBuf, point: ResumePoint, opts: &RunOptions) -> Result<RunSummary> {
+    let progress = Progress::new(&cfg, opts, point);
+    let (initial_successes, iterations) =
+        with_session(&cfg, &dir, opts, progress, |s| run_loop(s, opts, point))?;
+    if opts.report {
+        match crate::report::report(std::slice::from_ref(&dir), None) {
+            Ok(r) if !opts.quiet => println!("report: {}", r.dir.display()),
+            Ok(_) => {}
+            // The run's data is complete; a report can be made again with `mbmpc report`.
+            Err(e) => eprintln!("mbmpc run: warning: no report: {e}"),
+        }
+    }
+    Ok(RunSummary {
+        dir,
+        initial_successes,
+        initial_episodes: cfg.initial.episodes,
+        iterations,
+    })
+}
+
+/// Starts the children of a run in `dir` (whose config.toml they read), runs `body`
+/// over them, then stops them (the shutdown message, or SIGTERM when another
+/// experiment was heard) and saves the recording.
+pub(crate) fn with_session<T>(
+    cfg: &Config,
+    dir: &Path,
+    opts: &RunOptions,
+    progress: Progress,
+    body: impl FnOnce(&mut Session) -> Result<T>,
+) -> Result<T> {
     let url = cfg.lcm.url.clone().unwrap_or_default();
     let cfg_path = dir.join("config.toml");
     proc::install_signal_handlers();
@@ -933,7 +994,7 @@ fn execute(cfg: Config, dir: PathBuf, point: ResumePoint, opts: &RunOptions) -> 
     let mut lcm = Lcm::new(Some(&url))?;
     let ch = cfg.lcm.channels();
     let recorder = if opts.record {
-        let path = free_name(&dir, "traffic", "lcmlog");
+        let path = free_name(dir, "traffic", "lcmlog");
         let inbox = lcm.subscribe_raw_pattern(&ch.pattern(), 200_000)?;
         Some(Recorder {
             inbox,
@@ -981,7 +1042,7 @@ fn execute(cfg: Config, dir: PathBuf, point: ResumePoint, opts: &RunOptions) -> 
     let mut s = Session {
         lcm,
         config: cfg.clone(),
-        dir: dir.clone(),
+        dir: dir.to_path_buf(),
         children,
         reports,
         statuses,
@@ -990,7 +1051,7 @@ fn execute(cfg: Config, dir: PathBuf, point: ResumePoint, opts: &RunOptions) -> 
         states,
         last_seen: HashMap::new(),
         compute_us: Vec::new(),
-        progress: Progress::new(&cfg, opts, point),
+        progress,
         episode_commands: 0,
         recorder,
         own_pids,
@@ -998,7 +1059,7 @@ fn execute(cfg: Config, dir: PathBuf, point: ResumePoint, opts: &RunOptions) -> 
         external_plant: cfg.plant.external,
         plant_pid: None,
     };
-    let result = run_loop(&mut s, opts, point);
+    let result = body(&mut s);
     s.progress.finish();
     if s.foreign {
         // The shutdown message would stop the other experiment's processes too.
@@ -1029,21 +1090,7 @@ fn execute(cfg: Config, dir: PathBuf, point: ResumePoint, opts: &RunOptions) -> 
             println!("recorded {} LCM events", r.writer.events());
         }
     }
-    let (initial_successes, iterations) = result?;
-    if opts.report {
-        match crate::report::report(std::slice::from_ref(&dir), None) {
-            Ok(r) if !opts.quiet => println!("report: {}", r.dir.display()),
-            Ok(_) => {}
-            // The run's data is complete; a report can be made again with `mbmpc report`.
-            Err(e) => eprintln!("mbmpc run: warning: no report: {e}"),
-        }
-    }
-    Ok(RunSummary {
-        dir,
-        initial_successes,
-        initial_episodes: cfg.initial.episodes,
-        iterations,
-    })
+    result
 }
 
 fn run_loop(
@@ -1051,7 +1098,7 @@ fn run_loop(
     opts: &RunOptions,
     point: ResumePoint,
 ) -> Result<(usize, Vec<IterationSummary>)> {
-    s.wait_ready(Duration::from_secs_f64(s.config.lcm.ready_timeout_s))?;
+    s.ready()?;
     let cfg = s.config.clone();
     let started = Instant::now();
     let mut initial_successes = point.initial_successes;
@@ -1220,7 +1267,7 @@ fn episode_troubles(r: &episode_report_t) -> Option<String> {
     (!parts.is_empty()).then(|| parts.join(", "))
 }
 
-struct Progress {
+pub(crate) struct Progress {
     mode: ProgressMode,
     verbose: bool,
     iterations: usize,
@@ -1243,7 +1290,7 @@ enum ProgressMode {
 }
 
 impl Progress {
-    fn new(cfg: &Config, opts: &RunOptions, point: ResumePoint) -> Progress {
+    pub(crate) fn new(cfg: &Config, opts: &RunOptions, point: ResumePoint) -> Progress {
         use std::io::IsTerminal;
         let init = (cfg.initial.episodes * cfg.initial.steps) as u64;
         let per_it = (cfg.experiment.episodes * cfg.task.steps) as u64;
@@ -1300,7 +1347,7 @@ impl Progress {
         self.set_message(format!("iteration {it}/{}: training", self.iterations));
     }
 
-    fn episode_start(&mut self, it: i32, e: usize, steps: usize) {
+    pub(crate) fn episode_start(&mut self, it: i32, e: usize, steps: usize) {
         self.current_steps = steps as u64;
         let msg = if it == 0 {
             format!("initial data: episode {}/{}", e + 1, self.initial_episodes)
@@ -1322,7 +1369,7 @@ impl Progress {
         }
     }
 
-    fn episode_end(&mut self, r: &episode_report_t, planned: usize) {
+    pub(crate) fn episode_end(&mut self, r: &episode_report_t, planned: usize) {
         if let Some(what) = episode_troubles(r) {
             self.warn(&format!(
                 "mbmpc run: warning: iteration {} episode {}: {what} (episodes.csv)",
