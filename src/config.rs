@@ -198,6 +198,11 @@ pub enum Refit {
     /// the per-iteration one. Models: `models/model-<it>.json` for the first episode,
     /// `models/model-<it>-e<e>.json` for episode e.
     Episode,
+    /// As `Episode`, but only after an MPC episode that failed (and at the start of a
+    /// run or a resume): a model under which the peg went in stays in use, with the data
+    /// still aggregated, until an episode fails. Each refit is warm-started from the
+    /// model in use and trained on the per-episode window.
+    Failure,
 }
 
 /// How the plant advances.

@@ -289,6 +289,8 @@ pub(crate) struct Session {
     /// only by its heartbeats as process [`PLANT_ROLE`], from the pid first heard.
     external_plant: bool,
     plant_pid: Option<i32>,
+    /// The model file the controller has confirmed last.
+    current_model: Option<PathBuf>,
 }
 
 /// The plant's role name in `process_status_t`, whoever drives the plant.
@@ -569,6 +571,13 @@ impl Session {
                 let last = self.config.experiment.episodes as i32 - 1;
                 episode_model_path(&self.dir, iteration - 1, last)
             }
+            // The model in use, or after a resume the run's newest.
+            Refit::Failure => match &self.current_model {
+                Some(p) => p.clone(),
+                None => crate::play::newest_model(&self.dir)
+                    .map(|(p, _)| p)
+                    .unwrap_or_default(),
+            },
         };
         if self.config.model.warm_start && previous.is_file() {
             args.push("--init".into());
@@ -601,6 +610,7 @@ impl Session {
         }
         let seconds = started.elapsed().as_secs_f64();
         let s = self.confirm_model(&model)?;
+        self.current_model = Some(model);
         Ok((s.train_loss, s.val_loss, s.samples, seconds))
     }
 
@@ -647,7 +657,9 @@ impl Session {
             message: String::new(),
         };
         self.lcm.publish(&self.config.lcm.channels().model, &msg)?;
-        self.confirm_model(&abs).map(|_| ())
+        self.confirm_model(&abs)?;
+        self.current_model = Some(abs);
+        Ok(())
     }
 }
 
@@ -1058,6 +1070,7 @@ pub(crate) fn with_session<T>(
         foreign: false,
         external_plant: cfg.plant.external,
         plant_pid: None,
+        current_model: None,
     };
     let result = body(&mut s);
     s.progress.finish();
@@ -1138,9 +1151,21 @@ fn run_loop(
     let mut out = Vec::new();
     let n = cfg.state_dim();
     let m = cfg.action_dim();
+    let on_failure = cfg.experiment.refit == Refit::Failure;
+    // With refits after failures only: whether the last MPC episode failed (a session
+    // starts without a model, so it trains first).
+    let mut failed = true;
     for it in point.last_iteration + 1..=cfg.experiment.iterations as i32 {
-        s.progress.training(it);
-        let (train_loss, val_loss, train_samples, train_seconds) = s.train(it, 0)?;
+        let (train_loss, val_loss, train_samples, train_seconds) = if on_failure && !failed {
+            (f64::NAN, f64::NAN, 0, 0.0)
+        } else {
+            s.progress.training(it);
+            s.train(it, 0)?
+        };
+        let first_model = s
+            .current_model
+            .clone()
+            .unwrap_or_else(|| model_path(&s.dir, it));
         s.compute_us.clear();
         let mut sum = IterationSummary {
             iteration: it,
@@ -1151,13 +1176,14 @@ fn run_loop(
             ..Default::default()
         };
         for e in 0..cfg.experiment.episodes {
-            if e > 0 && cfg.experiment.refit == Refit::Episode {
+            if e > 0 && (cfg.experiment.refit == Refit::Episode || on_failure && failed) {
                 s.progress.training(it);
                 let (.., seconds) = s.train(it, e as i32)?;
                 sum.train_seconds += seconds;
             }
             s.progress.episode_start(it, e, cfg.task.steps);
             let r = s.episode(it, e as i32, PolicyKind::Mpc, cfg.task.steps)?;
+            failed = !r.success;
             sum.episodes += 1;
             sum.successes += usize::from(r.success);
             sum.state_cost += r.state_cost;
@@ -1176,7 +1202,7 @@ fn run_loop(
         let rows = dataset::read_rows(&s.dir.join("dataset.csv"), n, m)?;
         sum.dataset_rows = rows.len();
         // The prediction errors of the model the planner used: an ensemble's mean.
-        let model = crate::model::file::load_ensemble(&model_path(&s.dir, it), cfg.model.ensemble)?;
+        let model = crate::model::file::load_ensemble(&first_model, cfg.model.ensemble)?;
         let (e1, eh) = crate::evaluate::prediction_errors(&model, &rows, it, cfg.planner.horizon());
         sum.prediction_error = e1;
         sum.prediction_error_horizon = eh;

@@ -51,7 +51,9 @@ pub fn train_to_file(
     // train() keeps only the configured window of recent iterations; the per-episode
     // window is cut here instead.
     let mut train_cfg = config.model.clone();
-    if let (Refit::Episode, Some(w)) = (config.experiment.refit, config.model.window_iterations) {
+    if let (Refit::Episode | Refit::Failure, Some(w)) =
+        (config.experiment.refit, config.model.window_iterations)
+    {
         rows = dataset::episode_window(&rows, w, config.experiment.episodes);
         train_cfg.window_iterations = None;
     }
