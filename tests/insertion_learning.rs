@@ -50,6 +50,10 @@ fn insertion_cem_learns_in_a_ci_sized_run() {
         "planner.samples=50".into(),
         "planner.elites=5".into(),
         "model.epochs=30".into(),
+        // Every iteration's and episode's model, for the comparisons below: the config's
+        // refit after failures only would skip the models after successes (that
+        // schedule has its own test, tests/refit_failure.rs).
+        "experiment.refit=episode".into(),
     ] {
         cmd.arg("--set").arg(set);
     }
@@ -108,8 +112,8 @@ fn insertion_cem_learns_in_a_ci_sized_run() {
         !mbmpc::model::member_path(&path, 5).exists(),
         "a sixth member was written"
     );
-    // The config refits before every episode: the iteration's second episode planned
-    // over its own model.
+    // A refit before every episode: the iteration's second episode planned over its own
+    // model.
     let second = dir
         .join("models")
         .join(format!("model-{ITERATIONS:03}-e1.json"));
