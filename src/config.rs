@@ -199,9 +199,10 @@ pub enum Refit {
     /// `models/model-<it>-e<e>.json` for episode e.
     Episode,
     /// As `Episode`, but only after an MPC episode that failed (and at the start of a
-    /// run or a resume): a model under which the peg went in stays in use, with the data
-    /// still aggregated, until an episode fails. Each refit is warm-started from the
-    /// model in use and trained on the per-episode window.
+    /// run): a model under which the task succeeded stays in use, with the data still
+    /// aggregated, until an episode fails. Each refit is warm-started from the model in
+    /// use and trained on the per-episode window. A resume after a success takes up the
+    /// model in use again.
     Failure,
 }
 

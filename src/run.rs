@@ -865,6 +865,16 @@ pub fn prepare_resume(dir: &Path, cfg: &Config) -> Result<ResumePoint> {
     })
 }
 
+/// Whether the last episode in `dir/episodes.csv` succeeded.
+fn last_episode_succeeded(dir: &Path) -> Result<bool> {
+    let text = std::fs::read_to_string(dir.join("episodes.csv"))?;
+    Ok(text
+        .lines()
+        .skip(1)
+        .last()
+        .is_some_and(|l| l.split(',').nth(7) == Some("1")))
+}
+
 /// The first comma-separated field of a CSV line as an integer.
 fn first_field(line: &[u8]) -> Option<i32> {
     let end = line.iter().position(|&b| b == b',').unwrap_or(line.len());
@@ -1152,9 +1162,16 @@ fn run_loop(
     let n = cfg.state_dim();
     let m = cfg.action_dim();
     let on_failure = cfg.experiment.refit == Refit::Failure;
-    // With refits after failures only: whether the last MPC episode failed (a session
-    // starts without a model, so it trains first).
+    // With refits after failures only: whether the last MPC episode failed. A session
+    // starts without a model, so it trains first, unless it resumes after a success:
+    // then it keeps the model in use, as the run would have, the newest left by
+    // prepare_resume.
     let mut failed = true;
+    if on_failure && point.last_iteration > 0 && last_episode_succeeded(&s.dir)? {
+        let (model, _) = crate::play::newest_model(&s.dir)?;
+        s.use_model(&model, point.last_iteration)?;
+        failed = false;
+    }
     for it in point.last_iteration + 1..=cfg.experiment.iterations as i32 {
         let (train_loss, val_loss, train_samples, train_seconds) = if on_failure && !failed {
             (f64::NAN, f64::NAN, 0, 0.0)

@@ -84,6 +84,19 @@ fn refit_per_episode_killed_then_resumed_equals_uninterrupted() {
     );
 }
 
+/// The same with refits after failed episodes only: the resumed run takes up the model
+/// that was in use when its last kept episode succeeded, and refits where the
+/// uninterrupted run did. Models of five epochs, so that both cases occur (here: three
+/// failures in iteration 1, then successes, the resume after one).
+#[test]
+fn refit_after_failures_killed_then_resumed_equals_uninterrupted() {
+    let names = killed_then_resumed(&["experiment.refit=\"failure\"", "model.epochs=5"]);
+    assert!(
+        !names.is_empty() && names.len() < 3 * 4,
+        "some models kept, not one per episode: {names:?}"
+    );
+}
+
 /// Runs the reference and the killed-then-resumed run with `extra` settings, checks that
 /// they wrote the same files, and returns the names in models/.
 fn killed_then_resumed(extra: &[&str]) -> Vec<String> {
