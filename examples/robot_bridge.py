@@ -167,7 +167,8 @@ class Bridge:
         ep["applied"] = applied
         ep["first_sent"] = time.monotonic()
         done = ep["seq"] >= ep["steps"] or self.terminated()
-        self.latest = None if not self.realtime else self.latest
+        if not self.realtime:
+            self.latest = None  # lock-step: the next state needs its own answer
         self.publish_state(
             mbmpc.robot_state_t.STATUS_DONE if done else mbmpc.robot_state_t.STATUS_RUNNING
         )

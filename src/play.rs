@@ -61,9 +61,10 @@ pub fn newest_model(run: &Path) -> Result<(PathBuf, i32)> {
     let mut best: Option<((i32, i32), PathBuf)> = None;
     for e in entries.flatten() {
         let name = e.file_name().to_string_lossy().into_owned();
-        let Some(key) = model_key(&name) else {
+        let Some((it, ep, false)) = run::model_file_key(&name) else {
             continue;
         };
+        let key = (it, ep);
         if best.as_ref().is_none_or(|(k, _)| key > *k) {
             best = Some((key, e.path()));
         }
@@ -75,19 +76,6 @@ pub fn newest_model(run: &Path) -> Result<(PathBuf, i32)> {
             run.display()
         ),
     }
-}
-
-/// (iteration, episode) of a model file name `model-<it>.json` or `model-<it>-e<e>.json`.
-fn model_key(name: &str) -> Option<(i32, i32)> {
-    let stem = name.strip_prefix("model-")?.strip_suffix(".json")?;
-    let (it, ep) = match stem.split_once("-e") {
-        Some((it, ep)) => (it, ep.parse().ok()?),
-        None => (stem, 0),
-    };
-    if it.len() < 3 || !it.bytes().all(|b| b.is_ascii_digit()) {
-        return None;
-    }
-    Some((it.parse().ok()?, ep))
 }
 
 /// Plays the episodes; see the module docs.
@@ -108,8 +96,8 @@ pub fn play(opts: &PlayOptions) -> Result<PlaySummary> {
                 .with_context(|| format!("model {}: no such file", m.display()))?;
             let it = path
                 .file_name()
-                .and_then(|n| model_key(&n.to_string_lossy()))
-                .map_or(cfg.experiment.iterations as i32, |(it, _)| it);
+                .and_then(|n| run::model_file_key(&n.to_string_lossy()))
+                .map_or(cfg.experiment.iterations as i32, |(it, ..)| it);
             (path, it)
         }
         None => newest_model(&run)?,
@@ -163,7 +151,7 @@ pub fn play(opts: &PlayOptions) -> Result<PlaySummary> {
     let n = reports.len() as f64;
     let mean =
         |f: &dyn Fn(&crate::msg::episode_report_t) -> f64| reports.iter().map(f).sum::<f64>() / n;
-    let ms: Vec<f64> = us.iter().map(|&u| u as f64 / 1000.0).collect();
+    let (us_mean, _) = run::mean_std(&us);
     let summary = PlaySummary {
         dir: dir.clone(),
         model_sha256: crate::model::file_sha256(&model)?,
@@ -174,12 +162,8 @@ pub fn play(opts: &PlayOptions) -> Result<PlaySummary> {
         epsilon: cfg.experiment.epsilon,
         state_cost_mean: mean(&|r| r.state_cost),
         input_cost_mean: mean(&|r| r.input_cost),
-        compute_ms_mean: if ms.is_empty() {
-            0.0
-        } else {
-            ms.iter().sum::<f64>() / ms.len() as f64
-        },
-        compute_ms_max: ms.iter().copied().fold(0.0, f64::max),
+        compute_ms_mean: us_mean / 1000.0,
+        compute_ms_max: us.iter().copied().max().unwrap_or(0) as f64 / 1000.0,
         faults: reports.iter().map(|r| i64::from(r.faults)).sum(),
         seconds: started.elapsed().as_secs_f64(),
     };

@@ -261,6 +261,25 @@ fn episode_model_path(dir: &Path, iteration: i32, episode: i32) -> PathBuf {
     dir.join("models").join(name)
 }
 
+/// What a name of [`episode_model_path`]'s (or of an ensemble member beside it) says:
+/// (iteration, episode, whether it is a member file `….m<i>.json`). `None` for any
+/// other name.
+pub(crate) fn model_file_key(name: &str) -> Option<(i32, i32, bool)> {
+    let stem = name.strip_prefix("model-")?.strip_suffix(".json")?;
+    let (stem, member) = match stem.split_once(".m") {
+        Some((base, i)) => (base, i.parse::<usize>().is_ok()),
+        None => (stem, false),
+    };
+    let (it, ep) = match stem.split_once("-e") {
+        Some((it, ep)) => (it, ep.parse().ok()?),
+        None => (stem, 0),
+    };
+    if it.len() < 3 || !it.bytes().all(|b| b.is_ascii_digit()) {
+        return None;
+    }
+    Some((it.parse().ok()?, ep, member))
+}
+
 /// The runner's view of the children and the bus.
 pub(crate) struct Session {
     lcm: Lcm,
@@ -285,9 +304,8 @@ pub(crate) struct Session {
     /// Set when another experiment was heard: the run then stops its own children
     /// without the shutdown message, which the other experiment's would take too.
     foreign: bool,
-    /// `plant.external`: the plant is not a child but a process of the user's, known
+    /// With `plant.external` the plant is not a child but a process of the user's, known
     /// only by its heartbeats as process [`PLANT_ROLE`], from the pid first heard.
-    external_plant: bool,
     plant_pid: Option<i32>,
     /// The model file the controller has confirmed last.
     current_model: Option<PathBuf>,
@@ -329,7 +347,7 @@ impl Session {
         self.lcm.handle_timeout(dt)?;
         self.lcm.drain()?;
         while let Some(s) = self.statuses.pop() {
-            let plant = self.external_plant
+            let plant = self.config.plant.external
                 && s.process == PLANT_ROLE
                 && self.plant_pid.is_none_or(|p| p == s.pid);
             if !plant && !self.own_pids.contains(&s.pid) {
@@ -394,7 +412,7 @@ impl Session {
         if let Some(r) = self.recorder.as_mut() {
             r.save()?;
         }
-        if self.external_plant {
+        if self.config.plant.external {
             if let Some(seen) = self.last_seen.get(PLANT_ROLE) {
                 if seen.elapsed() > HUNG_AFTER {
                     bail!(
@@ -446,7 +464,7 @@ impl Session {
                 .filter(|c| !self.last_seen.contains_key(&c.name))
                 .map(|c| c.name.as_str())
                 .collect();
-            let no_plant = self.external_plant && !self.last_seen.contains_key(PLANT_ROLE);
+            let no_plant = self.config.plant.external && !self.last_seen.contains_key(PLANT_ROLE);
             if missing.is_empty() && !no_plant {
                 return Ok(());
             }
@@ -672,6 +690,8 @@ pub struct ResumePoint {
     pub initial_successes: usize,
     /// The last iteration whose row is in iterations.csv (0: none).
     pub last_iteration: i32,
+    /// The last episode kept (of `last_iteration`) succeeded.
+    pub last_success: bool,
 }
 
 impl ResumePoint {
@@ -680,6 +700,7 @@ impl ResumePoint {
         initial_done: false,
         initial_successes: 0,
         last_iteration: 0,
+        last_success: false,
     };
 }
 
@@ -819,8 +840,14 @@ pub fn prepare_resume(dir: &Path, cfg: &Config) -> Result<ResumePoint> {
     cut_after_iteration(&episodes, last)?;
     let mut initial_done = last > 0;
     let mut initial_successes = 0;
+    let mut last_success = false;
     if episodes.exists() {
         let text = std::fs::read_to_string(&episodes)?;
+        last_success = text
+            .lines()
+            .skip(1)
+            .last()
+            .is_some_and(|l| l.split(',').nth(7) == Some("1"));
         let initial: Vec<&str> = text
             .lines()
             .skip(1)
@@ -843,15 +870,10 @@ pub fn prepare_resume(dir: &Path, cfg: &Config) -> Result<ResumePoint> {
         for entry in std::fs::read_dir(&models)? {
             let entry = entry?;
             let name = entry.file_name().to_string_lossy().into_owned();
-            let stale = name.starts_with('.')
-                || name
-                    .strip_prefix("model-")
-                    .and_then(|n| n.strip_suffix(".json"))
-                    // model-007.json, its members model-007.m2.json, and the
-                    // per-episode models model-007-e3.json (and their members).
-                    .and_then(|n| n.split(['.', '-']).next())
-                    .and_then(|n| n.parse::<i32>().ok())
-                    .is_some_and(|k| k > last);
+            // model-007.json, its members model-007.m2.json, and the per-episode
+            // models model-007-e3.json (and their members).
+            let stale =
+                name.starts_with('.') || model_file_key(&name).is_some_and(|(it, ..)| it > last);
             if stale {
                 std::fs::remove_file(entry.path())?;
             }
@@ -862,17 +884,8 @@ pub fn prepare_resume(dir: &Path, cfg: &Config) -> Result<ResumePoint> {
         initial_done,
         initial_successes,
         last_iteration: last,
+        last_success,
     })
-}
-
-/// Whether the last episode in `dir/episodes.csv` succeeded.
-fn last_episode_succeeded(dir: &Path) -> Result<bool> {
-    let text = std::fs::read_to_string(dir.join("episodes.csv"))?;
-    Ok(text
-        .lines()
-        .skip(1)
-        .last()
-        .is_some_and(|l| l.split(',').nth(7) == Some("1")))
 }
 
 /// The first comma-separated field of a CSV line as an integer.
@@ -1078,7 +1091,6 @@ pub(crate) fn with_session<T>(
         recorder,
         own_pids,
         foreign: false,
-        external_plant: cfg.plant.external,
         plant_pid: None,
         current_model: None,
     };
@@ -1167,7 +1179,7 @@ fn run_loop(
     // then it keeps the model in use, as the run would have, the newest left by
     // prepare_resume.
     let mut failed = true;
-    if on_failure && point.last_iteration > 0 && last_episode_succeeded(&s.dir)? {
+    if on_failure && point.last_iteration > 0 && point.last_success {
         let (model, _) = crate::play::newest_model(&s.dir)?;
         s.use_model(&model, point.last_iteration)?;
         failed = false;
@@ -1485,7 +1497,7 @@ impl Progress {
     }
 }
 
-fn mean_std(v: &[i64]) -> (f64, f64) {
+pub(crate) fn mean_std(v: &[i64]) -> (f64, f64) {
     if v.is_empty() {
         return (0.0, 0.0);
     }
