@@ -134,6 +134,12 @@ pub struct ExperimentConfig {
     /// Algorithm 1, the default) or after every episode. Default `iteration`.
     #[serde(default)]
     pub refit: Refit,
+    /// With `refit = "failure"`: a model whose episode failed stays in use if it
+    /// succeeded in at least this many of its last `episodes` episodes (the failed one
+    /// included), so one failure of a good model does not replace it. Absent: every
+    /// failure refits.
+    #[serde(default)]
+    pub keep_after_failure: Option<usize>,
     /// Exploration when the plant is stuck (`[experiment.stall]`); off when absent.
     #[serde(default)]
     pub stall: Option<StallExplore>,
@@ -200,9 +206,10 @@ pub enum Refit {
     Episode,
     /// As `Episode`, but only after an MPC episode that failed (and at the start of a
     /// run): a model under which the task succeeded stays in use, with the data still
-    /// aggregated, until an episode fails. Each refit is warm-started from the model in
-    /// use and trained on the per-episode window. A resume after a success takes up the
-    /// model in use again.
+    /// aggregated, until an episode fails (or, with `experiment.keep_after_failure`, until
+    /// it fails too often). Each refit is warm-started from the model in use and trained
+    /// on the per-episode window. A resume that needs no refit takes up the model in use
+    /// again.
     Failure,
 }
 
@@ -501,6 +508,22 @@ impl Config {
                 "must be in [0, 1]".into(),
             ));
         }
+        if let Some(k) = self.experiment.keep_after_failure {
+            let key = "experiment.keep_after_failure".to_string();
+            if self.experiment.refit != Refit::Failure {
+                return Err((key, "needs experiment.refit = \"failure\"".into()));
+            }
+            if k == 0 || k >= self.experiment.episodes {
+                return Err((
+                    key,
+                    format!(
+                        "must be in 1..={} (of the last experiment.episodes = {} episodes, one failed)",
+                        self.experiment.episodes.saturating_sub(1),
+                        self.experiment.episodes
+                    ),
+                ));
+            }
+        }
         if let Some(st) = &self.experiment.stall {
             let key = |k: &str| format!("experiment.stall.{k}");
             if !(0.0..=1.0).contains(&st.epsilon) {
@@ -657,5 +680,30 @@ mod tests {
         // The simulator refuses such a config with the key's name, not MuJoCo's error.
         let err = crate::sim::plant::Plant::load(&loaded.config.plant).unwrap_err();
         assert!(err.to_string().contains("model"), "{err}");
+    }
+
+    #[test]
+    fn keep_after_failure_needs_refits_after_failures_and_fits_an_iteration() {
+        let cfg = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/cartpole-cem.toml");
+        let key = Some("experiment.keep_after_failure");
+        let on_failure = "experiment.refit=failure";
+        // cartpole-cem: 5 episodes per iteration, so 1..=4 of them with the failed one.
+        for ok in ["1", "4"] {
+            let set = format!("experiment.keep_after_failure={ok}");
+            assert_eq!(invalid_key(&cfg, &[on_failure, &set]), None, "{set}");
+        }
+        for bad in ["0", "5", "9"] {
+            let set = format!("experiment.keep_after_failure={bad}");
+            assert_eq!(
+                invalid_key(&cfg, &[on_failure, &set]).as_deref(),
+                key,
+                "{set}"
+            );
+        }
+        for refit in ["iteration", "episode"] {
+            let r = format!("experiment.refit={refit}");
+            let set = "experiment.keep_after_failure=3";
+            assert_eq!(invalid_key(&cfg, &[&r, set]).as_deref(), key, "{r}");
+        }
     }
 }

@@ -131,7 +131,7 @@ pub fn play(opts: &PlayOptions) -> Result<PlaySummary> {
     run::record_host(&dir);
     let iteration = last + 1;
     let started = Instant::now();
-    let progress = run::Progress::new(&cfg, &opts.run_opts, run::ResumePoint::FRESH);
+    let progress = run::Progress::new(&cfg, &opts.run_opts, &run::ResumePoint::FRESH);
     let steps = cfg.task.steps;
     let reports = run::with_session(&cfg, &dir, &opts.run_opts, progress, |s| {
         s.ready()?;

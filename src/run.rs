@@ -682,7 +682,7 @@ impl Session {
 }
 
 /// Where a run starts: from scratch, or after its last completed iteration.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq)]
 pub struct ResumePoint {
     /// The initial data set is complete (all initial episodes in episodes.csv).
     pub initial_done: bool,
@@ -690,8 +690,8 @@ pub struct ResumePoint {
     pub initial_successes: usize,
     /// The last iteration whose row is in iterations.csv (0: none).
     pub last_iteration: i32,
-    /// The last episode kept (of `last_iteration`) succeeded.
-    pub last_success: bool,
+    /// Whether each MPC episode kept succeeded, in order (iterations 1..=`last_iteration`).
+    pub mpc_successes: Vec<bool>,
 }
 
 impl ResumePoint {
@@ -700,7 +700,7 @@ impl ResumePoint {
         initial_done: false,
         initial_successes: 0,
         last_iteration: 0,
-        last_success: false,
+        mpc_successes: Vec::new(),
     };
 }
 
@@ -840,14 +840,15 @@ pub fn prepare_resume(dir: &Path, cfg: &Config) -> Result<ResumePoint> {
     cut_after_iteration(&episodes, last)?;
     let mut initial_done = last > 0;
     let mut initial_successes = 0;
-    let mut last_success = false;
+    let mut mpc_successes = Vec::new();
     if episodes.exists() {
         let text = std::fs::read_to_string(&episodes)?;
-        last_success = text
+        mpc_successes = text
             .lines()
             .skip(1)
-            .last()
-            .is_some_and(|l| l.split(',').nth(7) == Some("1"));
+            .filter(|l| first_field(l.as_bytes()).is_some_and(|it| it > 0))
+            .map(|l| l.split(',').nth(7) == Some("1"))
+            .collect();
         let initial: Vec<&str> = text
             .lines()
             .skip(1)
@@ -884,7 +885,7 @@ pub fn prepare_resume(dir: &Path, cfg: &Config) -> Result<ResumePoint> {
         initial_done,
         initial_successes,
         last_iteration: last,
-        last_success,
+        mpc_successes,
     })
 }
 
@@ -993,9 +994,9 @@ pub(crate) fn check_channels_free(cfg: &Config) -> Result<()> {
 
 /// Starts the children and runs the loop from `point`; writes the report at the end.
 fn execute(cfg: Config, dir: PathBuf, point: ResumePoint, opts: &RunOptions) -> Result<RunSummary> {
-    let progress = Progress::new(&cfg, opts, point);
+    let progress = Progress::new(&cfg, opts, &point);
     let (initial_successes, iterations) =
-        with_session(&cfg, &dir, opts, progress, |s| run_loop(s, opts, point))?;
+        with_session(&cfg, &dir, opts, progress, |s| run_loop(s, opts, &point))?;
     if opts.report {
         match crate::report::report(std::slice::from_ref(&dir), None) {
             Ok(r) if !opts.quiet => println!("report: {}", r.dir.display()),
@@ -1131,7 +1132,7 @@ pub(crate) fn with_session<T>(
 fn run_loop(
     s: &mut Session,
     opts: &RunOptions,
-    point: ResumePoint,
+    point: &ResumePoint,
 ) -> Result<(usize, Vec<IterationSummary>)> {
     s.ready()?;
     let cfg = s.config.clone();
@@ -1174,12 +1175,14 @@ fn run_loop(
     let n = cfg.state_dim();
     let m = cfg.action_dim();
     let on_failure = cfg.experiment.refit == Refit::Failure;
-    // With refits after failures only: whether the last MPC episode failed. A session
-    // starts without a model, so it trains first, unless it resumes after a success:
-    // then it keeps the model in use, as the run would have, the newest left by
-    // prepare_resume.
+    // With refits after failures only: whether the next episode needs a refit. A session
+    // starts without a model, so it trains first, unless it resumes where the run would
+    // have kept the model in use (the rule replayed over the episodes kept): then it
+    // takes that model up again, the newest left by prepare_resume.
+    let mut rule = FailureRule::new(cfg.experiment.keep_after_failure, cfg.experiment.episodes);
+    rule.replay(&point.mpc_successes);
     let mut failed = true;
-    if on_failure && point.last_iteration > 0 && point.last_success {
+    if on_failure && point.last_iteration > 0 && !rule.refit {
         let (model, _) = crate::play::newest_model(&s.dir)?;
         s.use_model(&model, point.last_iteration)?;
         failed = false;
@@ -1189,6 +1192,7 @@ fn run_loop(
             (f64::NAN, f64::NAN, 0, 0.0)
         } else {
             s.progress.training(it);
+            rule.trained();
             s.train(it, 0)?
         };
         let first_model = s
@@ -1207,12 +1211,14 @@ fn run_loop(
         for e in 0..cfg.experiment.episodes {
             if e > 0 && (cfg.experiment.refit == Refit::Episode || on_failure && failed) {
                 s.progress.training(it);
+                rule.trained();
                 let (.., seconds) = s.train(it, e as i32)?;
                 sum.train_seconds += seconds;
             }
             s.progress.episode_start(it, e, cfg.task.steps);
             let r = s.episode(it, e as i32, PolicyKind::Mpc, cfg.task.steps)?;
-            failed = !r.success;
+            rule.episode(r.success);
+            failed = rule.refit;
             sum.episodes += 1;
             sum.successes += usize::from(r.success);
             sum.state_cost += r.state_cost;
@@ -1270,6 +1276,59 @@ fn run_loop(
         ));
     }
     Ok((initial_successes, out))
+}
+
+/// When `refit = "failure"` refits: at the start, and after an MPC episode that failed,
+/// unless the model in use succeeded in at least `keep` of its last `span` episodes
+/// (`experiment.keep_after_failure` of `experiment.episodes`; without `keep`, after
+/// every failure).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct FailureRule {
+    keep: Option<usize>,
+    span: usize,
+    /// The outcomes of the model in use, oldest first.
+    under: Vec<bool>,
+    /// Whether the next episode needs a refit.
+    pub refit: bool,
+}
+
+impl FailureRule {
+    /// The rule at a run's start (no model yet: refit).
+    pub fn new(keep: Option<usize>, span: usize) -> FailureRule {
+        FailureRule {
+            keep,
+            span: span.max(1),
+            under: Vec::new(),
+            refit: true,
+        }
+    }
+
+    /// A new model is in use.
+    pub fn trained(&mut self) {
+        self.under.clear();
+        self.refit = false;
+    }
+
+    /// An MPC episode under the model in use ended.
+    pub fn episode(&mut self, success: bool) {
+        self.under.push(success);
+        let tail = &self.under[self.under.len().saturating_sub(self.span)..];
+        let kept = self
+            .keep
+            .is_some_and(|k| tail.iter().filter(|&&s| s).count() >= k);
+        self.refit = !success && !kept;
+    }
+
+    /// The rule after a run's MPC episodes (`successes`, in order), each preceded by the
+    /// refit the rule asked for.
+    pub fn replay(&mut self, successes: &[bool]) {
+        for &s in successes {
+            if self.refit {
+                self.trained();
+            }
+            self.episode(s);
+        }
+    }
 }
 
 /// The current UTC time as `YYYYmmdd-HHMMSS`.
@@ -1345,7 +1404,7 @@ enum ProgressMode {
 }
 
 impl Progress {
-    pub(crate) fn new(cfg: &Config, opts: &RunOptions, point: ResumePoint) -> Progress {
+    pub(crate) fn new(cfg: &Config, opts: &RunOptions, point: &ResumePoint) -> Progress {
         use std::io::IsTerminal;
         let init = (cfg.initial.episodes * cfg.initial.steps) as u64;
         let per_it = (cfg.experiment.episodes * cfg.task.steps) as u64;
@@ -1510,4 +1569,76 @@ pub(crate) fn mean_std(v: &[i64]) -> (f64, f64) {
 /// Opens a file for appending (used by tests that inspect logs).
 pub fn open_append(path: &Path) -> std::io::Result<File> {
     OpenOptions::new().create(true).append(true).open(path)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::FailureRule;
+
+    /// The refits the rule asks for before each of `outcomes`' episodes.
+    fn refits(keep: Option<usize>, outcomes: &[bool]) -> Vec<bool> {
+        let mut rule = FailureRule::new(keep, 5);
+        outcomes
+            .iter()
+            .map(|&s| {
+                let refit = rule.refit;
+                if refit {
+                    rule.trained();
+                }
+                rule.episode(s);
+                refit
+            })
+            .collect()
+    }
+
+    #[test]
+    fn without_keep_every_failure_refits() {
+        let (s, f) = (true, false);
+        assert_eq!(
+            refits(None, &[f, s, s, f, f, s]),
+            [true, true, false, false, true, true]
+        );
+    }
+
+    #[test]
+    fn a_model_that_mostly_succeeded_survives_one_failure() {
+        let (s, f) = (true, false);
+        // Four successes, a failure (4 of the last 5: kept), a second failure (3 of 5:
+        // refit); the new model fails at once (0 of 1: refit).
+        let outcomes = [s, s, s, s, f, f, f, s];
+        assert_eq!(
+            refits(Some(4), &outcomes),
+            [true, false, false, false, false, false, true, true]
+        );
+        // With 3 of 5 the second failure is kept too, the third is not.
+        assert_eq!(
+            refits(Some(3), &[s, s, s, s, f, f, f, s]),
+            [true, false, false, false, false, false, false, true]
+        );
+        // Only the model's last five count: a long record does not keep it forever.
+        let mut long = vec![s; 20];
+        long.extend([f, s, f, s]);
+        let r = refits(Some(4), &long);
+        assert_eq!(&r[20..], [false, false, false, true]);
+    }
+
+    #[test]
+    fn replay_gives_the_rule_of_the_uninterrupted_run() {
+        let (s, f) = (true, false);
+        let outcomes = [f, s, s, s, s, f, s, f, f, s, s, f];
+        for keep in [None, Some(2), Some(4)] {
+            for cut in 0..=outcomes.len() {
+                let mut live = FailureRule::new(keep, 5);
+                for &o in &outcomes[..cut] {
+                    if live.refit {
+                        live.trained();
+                    }
+                    live.episode(o);
+                }
+                let mut replayed = FailureRule::new(keep, 5);
+                replayed.replay(&outcomes[..cut]);
+                assert_eq!(replayed, live, "keep {keep:?}, after {cut} episodes");
+            }
+        }
+    }
 }

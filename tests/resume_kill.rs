@@ -97,6 +97,25 @@ fn refit_after_failures_killed_then_resumed_equals_uninterrupted() {
     );
 }
 
+/// The same with a model kept after a failure when it succeeded in 2 of its last 4
+/// episodes (`keep_after_failure`): the resumed run replays the rule over the episodes
+/// kept to decide whether to refit or take up the model in use. With this seed and
+/// 20-epoch models iteration 1 goes success, success, failure, failure under one model,
+/// so the resume comes after a failure on which the model was kept.
+#[test]
+fn keep_after_failure_killed_then_resumed_equals_uninterrupted() {
+    let names = killed_then_resumed(&[
+        "experiment.refit=\"failure\"",
+        "model.epochs=20",
+        "experiment.seed=5",
+        "experiment.keep_after_failure=2",
+    ]);
+    assert!(
+        !names.is_empty() && names.len() < 3 * 4,
+        "some models kept, not one per episode: {names:?}"
+    );
+}
+
 /// Runs the reference and the killed-then-resumed run with `extra` settings, checks that
 /// they wrote the same files, and returns the names in models/.
 fn killed_then_resumed(extra: &[&str]) -> Vec<String> {
