@@ -137,7 +137,8 @@ pub struct ExperimentConfig {
     /// With `refit = "failure"`: a model whose episode failed stays in use if it
     /// succeeded in at least this many of its last `episodes` episodes (the failed one
     /// included), so one failure of a good model does not replace it. Absent: every
-    /// failure refits.
+    /// failure refits. The other schedules do not use it (so that `--set
+    /// experiment.refit=iteration` gives the thesis' schedule on any config).
     #[serde(default)]
     pub keep_after_failure: Option<usize>,
     /// Exploration when the plant is stuck (`[experiment.stall]`); off when absent.
@@ -510,9 +511,6 @@ impl Config {
         }
         if let Some(k) = self.experiment.keep_after_failure {
             let key = "experiment.keep_after_failure".to_string();
-            if self.experiment.refit != Refit::Failure {
-                return Err((key, "needs experiment.refit = \"failure\"".into()));
-            }
             if k == 0 || k >= self.experiment.episodes {
                 return Err((
                     key,
@@ -683,7 +681,7 @@ mod tests {
     }
 
     #[test]
-    fn keep_after_failure_needs_refits_after_failures_and_fits_an_iteration() {
+    fn keep_after_failure_fits_an_iteration() {
         let cfg = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/cartpole-cem.toml");
         let key = Some("experiment.keep_after_failure");
         let on_failure = "experiment.refit=failure";
@@ -700,10 +698,11 @@ mod tests {
                 "{set}"
             );
         }
+        // The other schedules take the key and do not use it.
         for refit in ["iteration", "episode"] {
             let r = format!("experiment.refit={refit}");
             let set = "experiment.keep_after_failure=3";
-            assert_eq!(invalid_key(&cfg, &[&r, set]).as_deref(), key, "{r}");
+            assert_eq!(invalid_key(&cfg, &[&r, set]), None, "{r}");
         }
     }
 }
