@@ -509,7 +509,10 @@ impl Config {
                 "must be in [0, 1]".into(),
             ));
         }
-        if let Some(k) = self.experiment.keep_after_failure {
+        // Checked where it is used: the other schedules take it and ignore it.
+        if let (Some(k), Refit::Failure) =
+            (self.experiment.keep_after_failure, self.experiment.refit)
+        {
             let key = "experiment.keep_after_failure".to_string();
             if k == 0 || k >= self.experiment.episodes {
                 return Err((
@@ -698,11 +701,16 @@ mod tests {
                 "{set}"
             );
         }
-        // The other schedules take the key and do not use it.
+        // The other schedules take the key and do not use it, whatever its value (a
+        // config that keeps after failures, run with fewer episodes and another schedule).
         for refit in ["iteration", "episode"] {
             let r = format!("experiment.refit={refit}");
-            let set = "experiment.keep_after_failure=3";
-            assert_eq!(invalid_key(&cfg, &[&r, set]), None, "{r}");
+            for set in [
+                "experiment.keep_after_failure=3",
+                "experiment.keep_after_failure=9",
+            ] {
+                assert_eq!(invalid_key(&cfg, &[&r, set]), None, "{r} {set}");
+            }
         }
     }
 }
