@@ -34,8 +34,20 @@ fn read(path: &Path) -> String {
 
 const IN_USE: &str = "another experiment is on this run's channels";
 
+/// The two tests take turns: the first compares a run's data with the same run alone,
+/// and beside the other test's runs (two debug-build runs on a 2-core machine) a
+/// lock-step run's logger was seen to miss a step now and then (`gaps` 1 in
+/// episodes.csv, with no UDP receive-buffer errors in the kernel's counters), which
+/// makes the data differ for a reason other than the one tested.
+static TURN: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn turn() -> std::sync::MutexGuard<'static, ()> {
+    TURN.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 #[test]
 fn second_run_on_the_same_channels_refuses_and_the_first_is_undisturbed() {
+    let _turn = turn();
     let tmp = tempfile::tempdir().unwrap();
     let url = unique_lcm_url();
 
@@ -83,6 +95,7 @@ fn second_run_on_the_same_channels_refuses_and_the_first_is_undisturbed() {
 
 #[test]
 fn a_foreign_process_on_the_channels_stops_the_run_without_its_shutdown() {
+    let _turn = turn();
     let tmp = tempfile::tempdir().unwrap();
     let url = unique_lcm_url();
     let out = tmp.path().join("run");
