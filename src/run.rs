@@ -1181,14 +1181,12 @@ fn run_loop(
     // takes that model up again, the newest left by prepare_resume.
     let mut rule = FailureRule::new(cfg.experiment.keep_after_failure, cfg.experiment.episodes);
     rule.replay(&point.mpc_successes);
-    let mut failed = true;
     if on_failure && point.last_iteration > 0 && !rule.refit {
         let (model, _) = crate::play::newest_model(&s.dir)?;
         s.use_model(&model, point.last_iteration)?;
-        failed = false;
     }
     for it in point.last_iteration + 1..=cfg.experiment.iterations as i32 {
-        let (train_loss, val_loss, train_samples, train_seconds) = if on_failure && !failed {
+        let (train_loss, val_loss, train_samples, train_seconds) = if on_failure && !rule.refit {
             (f64::NAN, f64::NAN, 0, 0.0)
         } else {
             s.progress.training(it);
@@ -1209,7 +1207,7 @@ fn run_loop(
             ..Default::default()
         };
         for e in 0..cfg.experiment.episodes {
-            if e > 0 && (cfg.experiment.refit == Refit::Episode || on_failure && failed) {
+            if e > 0 && (cfg.experiment.refit == Refit::Episode || on_failure && rule.refit) {
                 s.progress.training(it);
                 rule.trained();
                 let (.., seconds) = s.train(it, e as i32)?;
@@ -1218,7 +1216,6 @@ fn run_loop(
             s.progress.episode_start(it, e, cfg.task.steps);
             let r = s.episode(it, e as i32, PolicyKind::Mpc, cfg.task.steps)?;
             rule.episode(r.success);
-            failed = rule.refit;
             sum.episodes += 1;
             sum.successes += usize::from(r.success);
             sum.state_cost += r.state_cost;
