@@ -3,9 +3,9 @@
 //! silently); at the end of each episode it flushes and fsyncs, then publishes
 //! `episode_report_t` with the episode's evaluation costs and success.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, VecDeque};
 use std::path::Path;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 
@@ -61,7 +61,16 @@ pub struct Logger {
     steps_of: BTreeMap<(i32, i32), i64>,
     /// Malformed messages dropped by the transport, added to the next report.
     pub dropped: i32,
+    /// States waiting for the command they say was applied, with their arrival time
+    /// ([`Logger::state_arrived`]).
+    held: VecDeque<(robot_state_t, Instant)>,
 }
+
+/// How long a state waits for the command it says was applied before it is taken as a
+/// gap. Commands and states come from different processes, and on a loaded machine the
+/// command of step k can reach the log after the state of step k+1 that applied it
+/// (seen with several lock-step runs on two cores).
+pub const COMMAND_WAIT: Duration = Duration::from_millis(200);
 
 impl Logger {
     pub fn open(config: &Config, out_dir: &Path) -> Result<Logger> {
@@ -75,6 +84,54 @@ impl Logger {
             current: None,
             steps_of: BTreeMap::new(),
             dropped: 0,
+            held: VecDeque::new(),
+        })
+    }
+
+    /// A state arrived at `now`: handled in arrival order, each once the command it
+    /// says was applied is there or it has waited [`COMMAND_WAIT`]. Returns the reports
+    /// of the episodes that ended.
+    pub fn state_arrived(
+        &mut self,
+        st: robot_state_t,
+        now: Instant,
+    ) -> Result<Vec<episode_report_t>> {
+        self.held.push_back((st, now));
+        self.release(now)
+    }
+
+    /// A command arrived at `now`; the states waiting for it are handled.
+    pub fn command_arrived(
+        &mut self,
+        cmd: robot_command_t,
+        now: Instant,
+    ) -> Result<Vec<episode_report_t>> {
+        self.on_command(cmd);
+        self.release(now)
+    }
+
+    /// Handles the held states that no longer wait (call it now and then: a state whose
+    /// command never comes is handled, as a gap, after [`COMMAND_WAIT`]).
+    pub fn release(&mut self, now: Instant) -> Result<Vec<episode_report_t>> {
+        let mut reports = Vec::new();
+        while let Some((st, at)) = self.held.front() {
+            if self.awaits_command(st) && now.saturating_duration_since(*at) < COMMAND_WAIT {
+                break;
+            }
+            let (st, _) = self.held.pop_front().expect("a front");
+            reports.extend(self.on_state(&st)?);
+        }
+        Ok(reports)
+    }
+
+    /// Whether `st` would pair with a command the log has not seen (yet).
+    fn awaits_command(&self, st: &robot_state_t) -> bool {
+        self.current.as_ref().is_some_and(|ep| {
+            (ep.iteration, ep.episode) == (st.iteration, st.episode)
+                && st.seq == ep.expected
+                && ep.prev_x.is_some()
+                && st.command_seq >= 0
+                && !ep.commands.contains_key(&st.command_seq)
         })
     }
 
@@ -231,7 +288,8 @@ pub fn run(config: &Config, out_dir: &Path) -> Result<()> {
     let mut lcm = proc::open_lcm(config)?;
     let ch = config.lcm.channels();
     // One inbox for the three channels, so that messages are handled in arrival order
-    // (a command always arrives after the state it answers and before the next state).
+    // (a command arrives after the state it answers; it usually arrives before the next
+    // state too, and when it does not, that state waits for it: Logger::state_arrived).
     let pattern = format!(
         "({}|{}|{})",
         escape_channel(&ch.episode),
@@ -248,7 +306,7 @@ pub fn run(config: &Config, out_dir: &Path) -> Result<()> {
                 if raw.channel == ch.state {
                     match robot_state_t::decode(data) {
                         Ok(st) => {
-                            if let Some(report) = logger.on_state(&st)? {
+                            for report in logger.state_arrived(st, Instant::now())? {
                                 lcm.publish(&ch.report, &report)?;
                             }
                         }
@@ -256,7 +314,11 @@ pub fn run(config: &Config, out_dir: &Path) -> Result<()> {
                     }
                 } else if raw.channel == ch.command {
                     match robot_command_t::decode(data) {
-                        Ok(cmd) => logger.on_command(cmd),
+                        Ok(cmd) => {
+                            for report in logger.command_arrived(cmd, Instant::now())? {
+                                lcm.publish(&ch.report, &report)?;
+                            }
+                        }
                         Err(_) => logger.dropped += 1,
                     }
                 } else {
@@ -268,6 +330,9 @@ pub fn run(config: &Config, out_dir: &Path) -> Result<()> {
                         Err(_) => logger.dropped += 1,
                     }
                 }
+            }
+            for report in logger.release(Instant::now())? {
+                lcm.publish(&ch.report, &report)?;
             }
             if inbox.overflowed() > 0 {
                 anyhow::bail!("log: {} messages lost to a full queue", inbox.overflowed());
@@ -349,5 +414,58 @@ mod tests {
         assert_eq!(rows.len(), 2);
         assert_eq!(rows[1].step, 3);
         assert_eq!(rows[1].u, vec![3.0]);
+    }
+
+    /// The command of step k reaching the log after the state of step k+1: that state
+    /// waits for it, and the row is written, in order, with no gap; a command that never
+    /// comes is a gap once the state has waited COMMAND_WAIT.
+    #[test]
+    fn a_command_late_for_the_next_state_still_pairs() {
+        let path =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/cartpole-shooting.toml");
+        let cfg = crate::config::load(&path, &[]).unwrap().config;
+        let dir = tempfile::tempdir().unwrap();
+        let mut log = Logger::open(&cfg, dir.path()).unwrap();
+        let run = robot_state_t::STATUS_RUNNING;
+        let t0 = Instant::now();
+        assert!(log
+            .state_arrived(state(0, run, 0.1), t0)
+            .unwrap()
+            .is_empty());
+        // State 1 before command 0, state 2 before command 1 as well.
+        assert!(log
+            .state_arrived(state(1, run, 0.1), t0)
+            .unwrap()
+            .is_empty());
+        assert!(log
+            .state_arrived(state(2, run, 0.2), t0)
+            .unwrap()
+            .is_empty());
+        assert!(log.command_arrived(command(0, 1.0), t0).unwrap().is_empty());
+        assert!(log.command_arrived(command(1, 2.0), t0).unwrap().is_empty());
+        // Command 2 never comes: state 3 waits, then is a gap.
+        assert!(log
+            .state_arrived(state(3, run, 0.3), t0)
+            .unwrap()
+            .is_empty());
+        assert!(log.release(t0 + COMMAND_WAIT / 2).unwrap().is_empty());
+        assert!(log.release(t0 + COMMAND_WAIT).unwrap().is_empty());
+        log.on_command(command(3, 4.0));
+        let later = t0 + COMMAND_WAIT * 2;
+        let reports = log
+            .state_arrived(state(4, robot_state_t::STATUS_DONE, 0.4), later)
+            .unwrap();
+        assert_eq!(reports.len(), 1, "report at DONE");
+        assert_eq!(reports[0].gaps, 1, "command 2 only");
+        assert_eq!(
+            reports[0].rows_written, 3,
+            "(0,1), (1,2), (3,4): only (2,3) is lost"
+        );
+        let rows = crate::dataset::read_rows(&dir.path().join("dataset.csv"), 4, 1).unwrap();
+        let steps: Vec<i64> = rows.iter().map(|r| r.step).collect();
+        assert_eq!(steps, vec![0, 1, 3]);
+        assert_eq!(rows[0].u, vec![1.0]);
+        assert_eq!(rows[1].u, vec![2.0]);
+        assert_eq!(rows[2].u, vec![4.0]);
     }
 }

@@ -35,10 +35,10 @@ fn read(path: &Path) -> String {
 const IN_USE: &str = "another experiment is on this run's channels";
 
 /// The two tests take turns: the first compares a run's data with the same run alone,
-/// and beside the other test's runs (two debug-build runs on a 2-core machine) a
-/// lock-step run's logger was seen to miss a step now and then (`gaps` 1 in
-/// episodes.csv, with no UDP receive-buffer errors in the kernel's counters), which
-/// makes the data differ for a reason other than the one tested.
+/// and beside the other test's runs (debug builds on a 2-core machine) a lock-step
+/// run's logger used to miss a step now and then (`gaps` 1): the command of step k
+/// reached it after the state of step k+1. The logger now waits for such a command
+/// (`mbmpc::logger::COMMAND_WAIT`); the turns keep this comparison off a loaded machine.
 static TURN: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 fn turn() -> std::sync::MutexGuard<'static, ()> {
