@@ -301,24 +301,18 @@ pub fn run(config: &Config, out_dir: &Path) -> Result<()> {
     let result = (|| -> Result<()> {
         while proc::turn(&mut lcm, &mut hb, Duration::from_millis(20))? {
             let mut shutdown = false;
+            // The reports of the episodes that ended this turn, published after it.
+            let mut reports = Vec::new();
             while let Some(raw) = inbox.pop() {
                 let data = &raw.data;
                 if raw.channel == ch.state {
                     match robot_state_t::decode(data) {
-                        Ok(st) => {
-                            for report in logger.state_arrived(st, Instant::now())? {
-                                lcm.publish(&ch.report, &report)?;
-                            }
-                        }
+                        Ok(st) => reports.extend(logger.state_arrived(st, Instant::now())?),
                         Err(_) => logger.dropped += 1,
                     }
                 } else if raw.channel == ch.command {
                     match robot_command_t::decode(data) {
-                        Ok(cmd) => {
-                            for report in logger.command_arrived(cmd, Instant::now())? {
-                                lcm.publish(&ch.report, &report)?;
-                            }
-                        }
+                        Ok(cmd) => reports.extend(logger.command_arrived(cmd, Instant::now())?),
                         Err(_) => logger.dropped += 1,
                     }
                 } else {
@@ -331,8 +325,9 @@ pub fn run(config: &Config, out_dir: &Path) -> Result<()> {
                     }
                 }
             }
-            for report in logger.release(Instant::now())? {
-                lcm.publish(&ch.report, &report)?;
+            reports.extend(logger.release(Instant::now())?);
+            for report in &reports {
+                lcm.publish(&ch.report, report)?;
             }
             if inbox.overflowed() > 0 {
                 anyhow::bail!("log: {} messages lost to a full queue", inbox.overflowed());
@@ -376,13 +371,18 @@ mod tests {
         }
     }
 
-    #[test]
-    fn pairs_counts_gaps_and_duplicates() {
+    /// A logger of the cart-pole config writing into a directory of its own.
+    fn open_log() -> (Logger, tempfile::TempDir) {
         let path =
             std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/cartpole-shooting.toml");
         let cfg = crate::config::load(&path, &[]).unwrap().config;
         let dir = tempfile::tempdir().unwrap();
-        let mut log = Logger::open(&cfg, dir.path()).unwrap();
+        (Logger::open(&cfg, dir.path()).unwrap(), dir)
+    }
+
+    #[test]
+    fn pairs_counts_gaps_and_duplicates() {
+        let (mut log, dir) = open_log();
         log.on_episode(&episode_control_t {
             iteration: 1,
             episode: 0,
@@ -421,11 +421,7 @@ mod tests {
     /// comes is a gap once the state has waited COMMAND_WAIT.
     #[test]
     fn a_command_late_for_the_next_state_still_pairs() {
-        let path =
-            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/cartpole-shooting.toml");
-        let cfg = crate::config::load(&path, &[]).unwrap().config;
-        let dir = tempfile::tempdir().unwrap();
-        let mut log = Logger::open(&cfg, dir.path()).unwrap();
+        let (mut log, dir) = open_log();
         let run = robot_state_t::STATUS_RUNNING;
         let t0 = Instant::now();
         assert!(log
