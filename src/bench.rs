@@ -223,7 +223,7 @@ fn cost(text: &str, state_dim: usize, action_dim: usize) -> Result<Cost, BenchEr
     Ok(Cost::new(&cfg, state_dim, action_dim)?)
 }
 
-fn shooting(horizon: usize, samples: usize, hold: f32) -> PlannerConfig {
+fn shooting(horizon: usize, samples: usize, hold: f32, refine_steps: usize) -> PlannerConfig {
     PlannerConfig::RandomShooting {
         horizon,
         samples,
@@ -231,6 +231,8 @@ fn shooting(horizon: usize, samples: usize, hold: f32) -> PlannerConfig {
         threads: 1,
         warm_start: false,
         hold,
+        refine_steps,
+        refine_learning_rate: 0.5,
     }
 }
 
@@ -281,7 +283,8 @@ fn tasks(members: usize) -> Result<Vec<Task>, BenchError> {
         hi,
         x0,
         planners: vec![
-            (shooting(10, 2000, 0.8), Some(31.6)), // the insertion configs' hold
+            // insertion-shooting's hold and refinement
+            (shooting(10, 2000, 0.8, 9), Some(31.6)),
             (
                 cem(
                     10,
@@ -303,7 +306,7 @@ fn tasks(members: usize) -> Result<Vec<Task>, BenchError> {
         hi: vec![10.0],
         x0: vec![0.01, -0.02, 0.005, 0.01],
         planners: vec![
-            (shooting(8, 20, 0.0), None),
+            (shooting(8, 20, 0.0, 0), None),
             (cem(8, 10, 5, PerDim::Scalar(25.0)), None),
             (gradient(5, 3), None),
         ],
@@ -320,9 +323,21 @@ fn flops_per_row(layers: &[usize]) -> f64 {
 fn flops_per_plan(cfg: &PlannerConfig, layers: &[usize]) -> f64 {
     let row = flops_per_row(layers);
     match cfg {
+        // The refinement's steps at least once each, forward and back (its retries after
+        // a rise are not counted).
         PlannerConfig::RandomShooting {
-            horizon, samples, ..
-        } => (samples * horizon) as f64 * row,
+            horizon,
+            samples,
+            refine_steps,
+            ..
+        } => {
+            let refine = if *refine_steps > 0 {
+                2 * (refine_steps + 1)
+            } else {
+                0
+            };
+            ((samples + refine) * horizon) as f64 * row
+        }
         PlannerConfig::Cem {
             horizon,
             samples,
@@ -339,6 +354,7 @@ fn setting(cfg: &PlannerConfig) -> String {
             horizon,
             samples,
             hold,
+            refine_steps,
             ..
         } => {
             let hold = if *hold > 0.0 {
@@ -346,7 +362,12 @@ fn setting(cfg: &PlannerConfig) -> String {
             } else {
                 String::new()
             };
-            format!("K={samples} H={horizon}{hold}")
+            let refine = if *refine_steps > 0 {
+                format!(" refine={refine_steps}")
+            } else {
+                String::new()
+            };
+            format!("K={samples} H={horizon}{hold}{refine}")
         }
         PlannerConfig::Cem {
             horizon,

@@ -100,7 +100,13 @@ fn oracle_mpc_over_the_true_simulator() {
                 *iterations = i;
             }
         }
-        PlannerConfig::RandomShooting { samples, .. } => {
+        PlannerConfig::RandomShooting {
+            samples,
+            refine_steps,
+            ..
+        } => {
+            // The oracle has no gradients to refine the chosen draw with.
+            *refine_steps = 0;
             if let Some(k) = env_usize("ORACLE_SAMPLES") {
                 *samples = k;
             }

@@ -91,6 +91,9 @@ fn plan_allocates_only_its_result() {
             warm_start: false,
             // The shooting configs' hold: its sampling path must not allocate either.
             hold: 0.8,
+            // And the insertion-shooting configs' refinement: its gradient steps too.
+            refine_steps: 9,
+            refine_learning_rate: 0.5,
         },
         PlannerConfig::Cem {
             horizon: 10,

@@ -123,18 +123,22 @@ fn cost(toml_text: &str, s: usize, m: usize) -> Cost {
 }
 
 fn configs(horizon: usize) -> Vec<PlannerConfig> {
-    // Random shooting twice: every step drawn afresh, and the shooting configs' hold.
-    let shooting = |hold| PlannerConfig::RandomShooting {
+    // Random shooting three times: every step drawn afresh, the shooting configs' hold,
+    // and the hold with the insertion-shooting configs' gradient refinement.
+    let shooting = |hold, refine_steps| PlannerConfig::RandomShooting {
         horizon,
         samples: 2000,
         range: None,
         threads: 1,
         warm_start: false,
         hold,
+        refine_steps,
+        refine_learning_rate: 0.5,
     };
     vec![
-        shooting(0.0),
-        shooting(0.8),
+        shooting(0.0, 0),
+        shooting(0.8, 0),
+        shooting(0.8, 9),
         PlannerConfig::Cem {
             horizon,
             samples: 200,
@@ -167,7 +171,7 @@ fn each_planner_finds_the_minimiser_of_a_quadratic() {
     );
     let x0 = [-0.4f32, 0.7];
     let u_star = [(0.5 + 0.4) / 1.5, (-0.2 - 0.7) / 1.5];
-    for (cfg, tol) in configs(1).into_iter().zip([0.08, 0.08, 0.02, 1e-3]) {
+    for (cfg, tol) in configs(1).into_iter().zip([0.08, 0.08, 0.02, 0.02, 1e-3]) {
         let mut p = build(&cfg, &[-1.0, -1.0], &[1.0, 1.0], 3).expect("build");
         let plan = p.plan(&model, &c, &x0).expect("plan");
         assert!(plan.fallback.is_none());
@@ -424,6 +428,104 @@ fn shooting_warm_start_keeps_the_previous_plan_while_it_is_cheapest() {
 }
 
 #[test]
+fn shooting_refinement_lowers_the_chosen_sequences_cost_and_never_raises_it() {
+    let model = Linear::point_mass(0.1);
+    let c = point_mass_cost();
+    let (h, k) = (8, 30);
+    let shooting = |steps: usize| {
+        RandomShooting::new(
+            Bounds::new(&[-2.0], &[2.0]).expect("bounds"),
+            h,
+            k,
+            None,
+            4,
+            1,
+            true,
+        )
+        .and_then(|p| p.with_refine(steps, 0.5))
+        .expect("shooting")
+    };
+    let (mut plain, mut refined) = (shooting(0), shooting(3));
+    let mut lower = 0;
+    for i in 0..40 {
+        let x = [1.0 - 0.05 * i as f32, 0.3 - 0.02 * i as f32];
+        // The same draws (one seed; the refinement draws nothing), each planner's
+        // previous plan forgotten: the refinement starts from the plain planner's choice.
+        plain.reset();
+        refined.reset();
+        let p0 = plain.plan(&model, &c, &x).expect("plan");
+        let p1 = refined.plan(&model, &c, &x).expect("plan");
+        assert!(
+            p1.predicted_cost <= p0.predicted_cost,
+            "{i}: {p1:?} vs {p0:?}"
+        );
+        if p1.predicted_cost < p0.predicted_cost - 1e-4 {
+            lower += 1;
+        }
+        // The plan is the refined sequence's first action and its cost, within bounds.
+        let seq = refined
+            .sequence()
+            .expect("warm start keeps the sequence")
+            .to_vec();
+        assert_eq!(p1.action[..], seq[..1]);
+        assert!(seq.iter().all(|u| (-2.0..=2.0).contains(u)), "{seq:?}");
+        assert!((p1.predicted_cost - sequence_cost(&model, &c, &x, &seq)).abs() < 1e-4);
+    }
+    // 30 uniform draws leave room: the gradient improves on nearly every one.
+    assert!(lower >= 30, "lower in {lower} of 40");
+    // A step size that is not positive is a config error.
+    for lr in [0.0, -1.0, f32::NAN] {
+        let b = Bounds::new(&[-2.0], &[2.0]).expect("bounds");
+        let p = RandomShooting::new(b, h, k, None, 4, 1, false).expect("shooting");
+        assert!(p.with_refine(3, lr).is_err(), "{lr}");
+    }
+}
+
+#[test]
+fn refine_keeps_only_steps_that_lower_the_cost() {
+    let model = Linear::point_mass(0.1);
+    let c = point_mass_cost();
+    let h = 6;
+    let x0 = [1.0f32, 0.0];
+    let mut gd =
+        GradientDescent::new(Bounds::new(&[-2.0], &[2.0]).expect("bounds"), h, 1, 0.5).expect("gd");
+    let start = vec![0.5f32; h];
+    let v0 = sequence_cost(&model, &c, &x0, &start);
+    // No steps: the sequence as it is, and its cost.
+    let mut us = start.clone();
+    let (kept, v) = gd
+        .refine(&model, &c, &x0, &mut us, 0, 0.5)
+        .expect("refine")
+        .expect("finite");
+    assert_eq!((kept, us.clone()), (0, start.clone()));
+    assert!((v - v0).abs() < 1e-5);
+    // A step size far too large for this cost: halved until the steps lower it.
+    for lr in [0.5, 1e4] {
+        let mut us = start.clone();
+        let (kept, v) = gd
+            .refine(&model, &c, &x0, &mut us, 5, lr)
+            .expect("refine")
+            .expect("finite");
+        assert!(kept >= 1, "lr {lr}: {kept}");
+        assert!(v < v0, "lr {lr}: {v} vs {v0}");
+        assert!((v - sequence_cost(&model, &c, &x0, &us)).abs() < 1e-4);
+        assert!(us.iter().all(|u| (-2.0..=2.0).contains(u)));
+    }
+    // A model that predicts NaN: nothing to refine, the sequence untouched.
+    let mut gd2 =
+        GradientDescent::new(Bounds::new(&[-2.0], &[2.0]).expect("bounds"), h, 1, 0.5).expect("gd");
+    let mut us = start.clone();
+    assert_eq!(
+        gd2.refine(&Broken, &c, &x0, &mut us, 3, 0.5)
+            .expect("refine"),
+        None
+    );
+    assert_eq!(us, start);
+    // A sequence of the wrong length is an error.
+    assert!(gd.refine(&model, &c, &x0, &mut [0.0; 3], 3, 0.5).is_err());
+}
+
+#[test]
 fn gradient_warm_start_shifts_and_reset_zeroes() {
     let model = Linear::point_mass(0.1);
     let c = cost(
@@ -658,7 +760,9 @@ fn planner_config_is_a_tagged_enum() {
             range: None,
             threads: 1,
             warm_start: false,
-            hold: 0.0
+            hold: 0.0,
+            refine_steps: 0,
+            ..
         }
     ));
     // Unknown keys and kinds are parse errors.

@@ -57,6 +57,10 @@ fn plans_do_not_depend_on_the_thread_count() {
             threads: 1,
             warm_start: false,
             hold: 0.0,
+            // With the shooting configs' refinement (on the calling thread, after the
+            // draws): the draws and the refined plan must both not depend on it.
+            refine_steps: 9,
+            refine_learning_rate: 0.5,
         },
         PlannerConfig::Cem {
             horizon: 5,

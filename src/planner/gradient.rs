@@ -43,6 +43,9 @@ pub struct GradientDescent {
     safe: Vec<f32>,
     /// One ensemble member's gradient.
     member_grad: Vec<f32>,
+    /// [`GradientDescent::refine`]'s candidate sequence and its gradient.
+    cand: Vec<f32>,
+    cand_grad: Vec<f32>,
 }
 
 impl GradientDescent {
@@ -74,6 +77,8 @@ impl GradientDescent {
             xs: Vec::new(),
             folded: FoldedSet::default(),
             member_grad: Vec::new(),
+            cand: Vec::new(),
+            cand_grad: Vec::new(),
             hidden: vec![Vec::new(); horizon],
             ws: (0..horizon).map(|_| Workspace::new()).collect(),
             join: Vec::new(),
@@ -122,6 +127,69 @@ impl GradientDescent {
         let v = self.backprop(folded.load_with(model, true), cost, x0, us, grad);
         self.folded = folded;
         Ok(v)
+    }
+
+    /// Refines `us` (H × m, within the bounds), the sequence another planner chose, by up
+    /// to `steps` projected gradient steps `u ← proj(u − γ · dV/du)` on V from x0, each
+    /// kept only if V falls: after a rise (or a non-finite V) γ halves and the step is
+    /// tried again, at most 4 · `steps` tries in all, starting from `learning_rate`.
+    /// Returns the steps kept and V of the result, `None` (and `us` unchanged) when V or
+    /// its gradient at `us` is not finite. The planner's own sequence is left alone.
+    pub fn refine(
+        &mut self,
+        model: &dyn Dynamics,
+        cost: &Cost,
+        x0: &[f32],
+        us: &mut [f32],
+        steps: usize,
+        learning_rate: f32,
+    ) -> Result<Option<(usize, f32)>, PlanError> {
+        check_dims(model, cost, &self.bounds, x0)?;
+        let hm = self.horizon * self.bounds.dim();
+        if us.len() != hm {
+            return Err(PlanError::Dimension {
+                what: "action sequence",
+                got: us.len(),
+                expected: hm,
+            });
+        }
+        let mut grad = std::mem::take(&mut self.grad);
+        let mut cand_grad = std::mem::take(&mut self.cand_grad);
+        grad.resize(hm, 0.0);
+        cand_grad.resize(hm, 0.0);
+        let mut cand = std::mem::take(&mut self.cand);
+        cand.resize(hm, 0.0);
+        let mut folded = std::mem::take(&mut self.folded);
+        let model = folded.load_with(model, true);
+        let mut v = self.backprop(model, cost, x0, us, &mut grad);
+        let mut out = None;
+        if v.is_finite() && grad.iter().all(|g| g.is_finite()) {
+            let (mut lr, mut kept, mut tries) = (learning_rate, 0, 0);
+            // A zero gradient (a flat cost, or a model without one) leaves nothing to do.
+            let moves = |g: &[f32]| g.iter().all(|g| g.is_finite()) && g.iter().any(|g| *g != 0.0);
+            while kept < steps && tries < 4 * steps && moves(&grad) {
+                tries += 1;
+                for ((c, u), g) in cand.iter_mut().zip(us.iter()).zip(&grad) {
+                    *c = u - lr * g;
+                }
+                self.bounds.clamp_rows(&mut cand);
+                let vc = self.backprop(model, cost, x0, &cand, &mut cand_grad);
+                if vc.is_finite() && vc < v {
+                    v = vc;
+                    us.copy_from_slice(&cand);
+                    std::mem::swap(&mut grad, &mut cand_grad);
+                    kept += 1;
+                } else {
+                    lr *= 0.5;
+                }
+            }
+            out = Some((kept, v));
+        }
+        self.grad = grad;
+        self.cand = cand;
+        self.cand_grad = cand_grad;
+        self.folded = folded;
+        Ok(out)
     }
 
     /// V(us) from x0: the mean over the model's members (one unless an ensemble).

@@ -150,6 +150,16 @@ pub enum PlannerConfig {
         /// drawn afresh.
         #[serde(default)]
         hold: f32,
+        /// Gradient steps that refine the chosen sequence through the model, each kept
+        /// only if the predicted cost falls (a choice beyond the thesis' Algorithm 3; see
+        /// `planner/random_shooting.rs`). Default 0: off, the cheapest draw's first
+        /// action as it is.
+        #[serde(default)]
+        refine_steps: usize,
+        /// The refinement's first step size γ (action units per unit of dV/du), halved
+        /// after every step that would raise the cost. Default 0.5.
+        #[serde(default = "default_lr")]
+        refine_learning_rate: f32,
     },
     /// Cross-entropy method, Algorithm 4.
     Cem {
@@ -359,6 +369,8 @@ pub fn build(
             threads,
             warm_start,
             hold,
+            refine_steps,
+            refine_learning_rate,
         } => Box::new(
             RandomShooting::new(
                 bounds,
@@ -369,7 +381,8 @@ pub fn build(
                 *threads,
                 *warm_start,
             )?
-            .with_hold(*hold)?,
+            .with_hold(*hold)?
+            .with_refine(*refine_steps, *refine_learning_rate)?,
         ),
         PlannerConfig::Cem {
             horizon,

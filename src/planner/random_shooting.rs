@@ -19,6 +19,12 @@
 //! afresh, a sequence's torques over the horizon mostly cancel, and among K = 2000 draws
 //! hardly any pushes steadily in one direction, which is what moving the arm or sliding
 //! the peg takes.
+//!
+//! Refine (optional, off by default; also beyond Algorithm 3): the chosen sequence is
+//! then improved by a few projected gradient steps on the same cost through the same
+//! model ([`GradientDescent::refine`], each step kept only if the predicted cost falls),
+//! and the action is the refined sequence's first. The K draws find where to push; the
+//! gradient sets how hard, which the best of K uniform draws leaves to chance.
 
 use rand::{RngCore, SeedableRng};
 use rand_pcg::Pcg64Mcg;
@@ -26,7 +32,8 @@ use rand_pcg::Pcg64Mcg;
 use super::population::{Lanes, Population, Sampler, LANES};
 use super::rollout::FoldedSet;
 use super::{
-    argmin_finite, check_dims, Bounds, Dynamics, Fallback, PerDim, Plan, PlanError, Planner,
+    argmin_finite, check_dims, Bounds, Dynamics, Fallback, GradientDescent, PerDim, Plan,
+    PlanError, Planner,
 };
 use crate::cost::Cost;
 
@@ -128,9 +135,48 @@ pub struct RandomShooting {
     /// The safe action, the shifted sequence's new last step.
     safe: Vec<f32>,
     one_cost: Vec<f32>,
+    /// The gradient refinement of the chosen sequence, if on (module docs).
+    refine: Option<Refine>,
+}
+
+/// Gradient steps on the chosen sequence (see [`RandomShooting::with_refine`]).
+#[derive(Debug)]
+struct Refine {
+    gd: GradientDescent,
+    steps: usize,
+    learning_rate: f32,
+    /// The chosen sequence being refined (H × m).
+    seq: Vec<f32>,
 }
 
 impl RandomShooting {
+    /// The planner with the chosen sequence refined by up to `steps` gradient steps of
+    /// `learning_rate` (action units per unit of dV/du), each kept only if the predicted
+    /// cost falls (module docs); `steps` 0 leaves it off.
+    pub fn with_refine(
+        mut self,
+        steps: usize,
+        learning_rate: f32,
+    ) -> Result<RandomShooting, PlanError> {
+        if !(learning_rate.is_finite() && learning_rate > 0.0) {
+            return Err(PlanError::Config(
+                "random_shooting: refine_learning_rate must be finite and > 0".into(),
+            ));
+        }
+        self.refine = if steps == 0 {
+            None
+        } else {
+            let m = self.bounds.dim();
+            Some(Refine {
+                gd: GradientDescent::new(self.bounds.clone(), self.horizon, steps, learning_rate)?,
+                steps,
+                learning_rate,
+                seq: vec![0.0; self.horizon * m],
+            })
+        };
+        Ok(self)
+    }
+
     /// The planner with each sampled value repeating the same sequence's previous step
     /// with probability `hold` in [0, 1) instead of a fresh uniform draw (module docs).
     pub fn with_hold(mut self, hold: f32) -> Result<RandomShooting, PlanError> {
@@ -197,6 +243,7 @@ impl RandomShooting {
             },
             horizon,
             rng: Pcg64Mcg::seed_from_u64(seed),
+            refine: None,
         })
     }
 
@@ -223,44 +270,64 @@ impl Planner for RandomShooting {
         }
         let seed = self.rng.next_u64();
         let pop = &mut self.population;
+        let model_in = model;
         let model = self.folded.load(model);
         pop.sample_and_evaluate(model, cost, x0, seed, &self.uniform);
         let (m, h) = (self.bounds.dim(), self.horizon);
         let best = argmin_finite(pop.costs()).map(|j| (j, pop.costs()[j]));
+        // The previous plan, one step on: kept if nothing fresh beats it.
+        let mut kept_prev = None;
         if self.warm {
-            // The previous plan, one step on: kept if nothing fresh beats it.
             self.prev.copy_within(m.., 0);
             self.prev[(h - 1) * m..].copy_from_slice(&self.safe);
             let scratch = pop.scratch();
             model.costs(cost, x0, &self.prev, 1, h, m, &mut self.one_cost, scratch);
             let c = self.one_cost[0];
-            if c.is_finite() && best.is_none_or(|(_, b)| c <= b) {
-                return Ok(Plan {
-                    action: self.prev[..m].to_vec(),
-                    predicted_cost: c,
-                    fallback: None,
-                });
-            }
+            kept_prev = (c.is_finite() && best.is_none_or(|(_, b)| c <= b)).then_some(c);
         }
-        match best {
-            Some((j, c)) => {
-                let mut action = vec![0.0; m];
+        let mut action = vec![0.0; m];
+        let mut predicted_cost = match (kept_prev, best) {
+            (Some(c), _) => {
+                action.copy_from_slice(&self.prev[..m]);
+                if let Some(r) = self.refine.as_mut() {
+                    r.seq.copy_from_slice(&self.prev);
+                }
+                c
+            }
+            (None, Some((j, c))) => {
                 pop.first_action(j, &mut action);
                 if self.warm_start {
                     pop.sequence(j, &mut self.prev);
                     self.warm = true;
                 }
-                Ok(Plan {
-                    action,
-                    predicted_cost: c,
-                    fallback: None,
-                })
+                if let Some(r) = self.refine.as_mut() {
+                    pop.sequence(j, &mut r.seq);
+                }
+                c
             }
-            None => {
+            (None, None) => {
                 self.warm = false;
-                Ok(self.bounds.fallback(Fallback::NonFiniteCost))
+                return Ok(self.bounds.fallback(Fallback::NonFiniteCost));
+            }
+        };
+        if let Some(r) = self.refine.as_mut() {
+            let refined =
+                r.gd.refine(model_in, cost, x0, &mut r.seq, r.steps, r.learning_rate)?;
+            if let Some((kept, v)) = refined {
+                if kept > 0 {
+                    action.copy_from_slice(&r.seq[..m]);
+                    predicted_cost = v;
+                    if self.warm_start {
+                        self.prev.copy_from_slice(&r.seq);
+                    }
+                }
             }
         }
+        Ok(Plan {
+            action,
+            predicted_cost,
+            fallback: None,
+        })
     }
 
     fn horizon(&self) -> usize {
