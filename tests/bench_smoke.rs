@@ -60,10 +60,11 @@ fn report_covers_every_planner_with_exact_flops() {
             .find(|p| p.task == task && p.planner == planner)
             .map(|p| p.flops_per_plan)
     };
-    // 2 · (39·64 + 64·32) = 9088 FLOPs per row.
+    // 2 · (39·64 + 64·32) = 9088 FLOPs per row; the insertion configs' 9 refinement
+    // steps count forward and back once each, and once more for the starting point.
     assert_eq!(
         flops("insertion", "random_shooting"),
-        Some(9088.0 * 2000.0 * 10.0)
+        Some(9088.0 * (2000.0 + 2.0 * 10.0) * 10.0)
     );
     assert_eq!(
         flops("insertion", "cem"),
