@@ -372,23 +372,19 @@ fn sequence_cost(model: &Linear, c: &Cost, x0: &[f32], seq: &[f32]) -> f32 {
     v
 }
 
+/// Random shooting of `k` sequences over `h` steps within ±2, one thread, for
+/// [`Linear::point_mass`].
+fn point_mass_shooting(h: usize, k: usize, seed: u64, warm_start: bool) -> RandomShooting {
+    let bounds = Bounds::new(&[-2.0], &[2.0]).expect("bounds");
+    RandomShooting::new(bounds, h, k, None, seed, 1, warm_start).expect("shooting")
+}
+
 #[test]
 fn shooting_warm_start_keeps_the_previous_plan_while_it_is_cheapest() {
     let model = Linear::point_mass(0.1);
     let c = point_mass_cost();
     let (h, k) = (8, 30);
-    let shooting = |warm: bool| {
-        RandomShooting::new(
-            Bounds::new(&[-2.0], &[2.0]).expect("bounds"),
-            h,
-            k,
-            None,
-            9,
-            1,
-            warm,
-        )
-        .expect("shooting")
-    };
+    let shooting = |warm: bool| point_mass_shooting(h, k, 9, warm);
     let mut warm = shooting(true);
     assert!(warm.sequence().is_none());
     let mut x = vec![1.0f32, 0.0];
@@ -433,17 +429,9 @@ fn shooting_refinement_lowers_the_chosen_sequences_cost_and_never_raises_it() {
     let c = point_mass_cost();
     let (h, k) = (8, 30);
     let shooting = |steps: usize| {
-        RandomShooting::new(
-            Bounds::new(&[-2.0], &[2.0]).expect("bounds"),
-            h,
-            k,
-            None,
-            4,
-            1,
-            true,
-        )
-        .and_then(|p| p.with_refine(steps, 0.5))
-        .expect("shooting")
+        point_mass_shooting(h, k, 4, true)
+            .with_refine(steps, 0.5)
+            .expect("refine")
     };
     let (mut plain, mut refined) = (shooting(0), shooting(3));
     let mut lower = 0;
@@ -475,8 +463,7 @@ fn shooting_refinement_lowers_the_chosen_sequences_cost_and_never_raises_it() {
     assert!(lower >= 30, "lower in {lower} of 40");
     // A step size that is not positive is a config error.
     for lr in [0.0, -1.0, f32::NAN] {
-        let b = Bounds::new(&[-2.0], &[2.0]).expect("bounds");
-        let p = RandomShooting::new(b, h, k, None, 4, 1, false).expect("shooting");
+        let p = point_mass_shooting(h, k, 4, false);
         assert!(p.with_refine(3, lr).is_err(), "{lr}");
     }
 }
@@ -487,14 +474,17 @@ fn refine_keeps_only_steps_that_lower_the_cost() {
     let c = point_mass_cost();
     let h = 6;
     let x0 = [1.0f32, 0.0];
-    let mut gd =
-        GradientDescent::new(Bounds::new(&[-2.0], &[2.0]).expect("bounds"), h, 1, 0.5).expect("gd");
+    // The refinement takes its steps and first step size from the planner.
+    let gd = |steps, lr| {
+        GradientDescent::new(Bounds::new(&[-2.0], &[2.0]).expect("bounds"), h, steps, lr)
+            .expect("gd")
+    };
     let start = vec![0.5f32; h];
     let v0 = sequence_cost(&model, &c, &x0, &start);
     // No steps: the sequence as it is, and its cost.
     let mut us = start.clone();
-    let (kept, v) = gd
-        .refine(&model, &c, &x0, &mut us, 0, 0.5)
+    let (kept, v) = gd(0, 0.5)
+        .refine(&model, &c, &x0, &mut us)
         .expect("refine")
         .expect("finite");
     assert_eq!((kept, us.clone()), (0, start.clone()));
@@ -502,8 +492,8 @@ fn refine_keeps_only_steps_that_lower_the_cost() {
     // A step size far too large for this cost: halved until the steps lower it.
     for lr in [0.5, 1e4] {
         let mut us = start.clone();
-        let (kept, v) = gd
-            .refine(&model, &c, &x0, &mut us, 5, lr)
+        let (kept, v) = gd(5, lr)
+            .refine(&model, &c, &x0, &mut us)
             .expect("refine")
             .expect("finite");
         assert!(kept >= 1, "lr {lr}: {kept}");
@@ -512,17 +502,16 @@ fn refine_keeps_only_steps_that_lower_the_cost() {
         assert!(us.iter().all(|u| (-2.0..=2.0).contains(u)));
     }
     // A model that predicts NaN: nothing to refine, the sequence untouched.
-    let mut gd2 =
-        GradientDescent::new(Bounds::new(&[-2.0], &[2.0]).expect("bounds"), h, 1, 0.5).expect("gd");
     let mut us = start.clone();
     assert_eq!(
-        gd2.refine(&Broken, &c, &x0, &mut us, 3, 0.5)
+        gd(3, 0.5)
+            .refine(&Broken, &c, &x0, &mut us)
             .expect("refine"),
         None
     );
     assert_eq!(us, start);
     // A sequence of the wrong length is an error.
-    assert!(gd.refine(&model, &c, &x0, &mut [0.0; 3], 3, 0.5).is_err());
+    assert!(gd(3, 0.5).refine(&model, &c, &x0, &mut [0.0; 3]).is_err());
 }
 
 #[test]

@@ -130,19 +130,18 @@ impl GradientDescent {
     }
 
     /// Refines `us` (H × m, within the bounds), the sequence another planner chose, by up
-    /// to `steps` projected gradient steps `u ← proj(u − γ · dV/du)` on V from x0, each
-    /// kept only if V falls: after a rise (or a non-finite V) γ halves and the step is
-    /// tried again, at most 4 · `steps` tries in all, starting from `learning_rate`.
-    /// Returns the steps kept and V of the result, `None` (and `us` unchanged) when V or
-    /// its gradient at `us` is not finite. The planner's own sequence is left alone.
+    /// to the planner's `steps` projected gradient steps `u ← proj(u − γ · dV/du)` on V
+    /// from x0, each kept only if V falls: after a rise (or a non-finite V) γ halves and
+    /// the step is tried again, at most 4 · `steps` tries in all, starting from the
+    /// planner's learning rate. Returns the steps kept and V of the result, `None` (and
+    /// `us` unchanged) when V or its gradient at `us` is not finite. The planner's own
+    /// sequence is left alone.
     pub fn refine(
         &mut self,
         model: &dyn Dynamics,
         cost: &Cost,
         x0: &[f32],
         us: &mut [f32],
-        steps: usize,
-        learning_rate: f32,
     ) -> Result<Option<(usize, f32)>, PlanError> {
         check_dims(model, cost, &self.bounds, x0)?;
         let hm = self.horizon * self.bounds.dim();
@@ -164,7 +163,7 @@ impl GradientDescent {
         let mut v = self.backprop(model, cost, x0, us, &mut grad);
         let mut out = None;
         if v.is_finite() && grad.iter().all(|g| g.is_finite()) {
-            let (mut lr, mut kept, mut tries) = (learning_rate, 0, 0);
+            let (steps, mut lr, mut kept, mut tries) = (self.steps, self.learning_rate, 0, 0);
             // A zero gradient (a flat cost, or a model without one) leaves nothing to do.
             let moves = |g: &[f32]| g.iter().all(|g| g.is_finite()) && g.iter().any(|g| *g != 0.0);
             while kept < steps && tries < 4 * steps && moves(&grad) {

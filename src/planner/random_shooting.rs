@@ -142,9 +142,8 @@ pub struct RandomShooting {
 /// Gradient steps on the chosen sequence (see [`RandomShooting::with_refine`]).
 #[derive(Debug)]
 struct Refine {
+    /// Holds the number of steps and the first step size.
     gd: GradientDescent,
-    steps: usize,
-    learning_rate: f32,
     /// The chosen sequence being refined (H × m).
     seq: Vec<f32>,
 }
@@ -169,8 +168,6 @@ impl RandomShooting {
             let m = self.bounds.dim();
             Some(Refine {
                 gd: GradientDescent::new(self.bounds.clone(), self.horizon, steps, learning_rate)?,
-                steps,
-                learning_rate,
                 seq: vec![0.0; self.horizon * m],
             })
         };
@@ -311,9 +308,7 @@ impl Planner for RandomShooting {
             }
         };
         if let Some(r) = self.refine.as_mut() {
-            let refined =
-                r.gd.refine(model_in, cost, x0, &mut r.seq, r.steps, r.learning_rate)?;
-            if let Some((kept, v)) = refined {
+            if let Some((kept, v)) = r.gd.refine(model_in, cost, x0, &mut r.seq)? {
                 if kept > 0 {
                     action.copy_from_slice(&r.seq[..m]);
                     predicted_cost = v;
