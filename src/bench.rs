@@ -223,7 +223,13 @@ fn cost(text: &str, state_dim: usize, action_dim: usize) -> Result<Cost, BenchEr
     Ok(Cost::new(&cfg, state_dim, action_dim)?)
 }
 
-fn shooting(horizon: usize, samples: usize, hold: f32, refine_steps: usize) -> PlannerConfig {
+fn shooting(
+    horizon: usize,
+    samples: usize,
+    hold: f32,
+    refine_steps: usize,
+    refine_candidates: usize,
+) -> PlannerConfig {
     PlannerConfig::RandomShooting {
         horizon,
         samples,
@@ -233,6 +239,7 @@ fn shooting(horizon: usize, samples: usize, hold: f32, refine_steps: usize) -> P
         hold,
         refine_steps,
         refine_learning_rate: 0.5,
+        refine_candidates,
     }
 }
 
@@ -283,8 +290,8 @@ fn tasks(members: usize) -> Result<Vec<Task>, BenchError> {
         hi,
         x0,
         planners: vec![
-            // insertion-shooting's hold and refinement
-            (shooting(10, 2000, 0.8, 9), Some(31.6)),
+            // insertion-shooting's hold and refinement of its 4 cheapest draws
+            (shooting(10, 2000, 0.8, 9, 4), Some(31.6)),
             (
                 cem(
                     10,
@@ -306,7 +313,7 @@ fn tasks(members: usize) -> Result<Vec<Task>, BenchError> {
         hi: vec![10.0],
         x0: vec![0.01, -0.02, 0.005, 0.01],
         planners: vec![
-            (shooting(8, 20, 0.0, 0), None),
+            (shooting(8, 20, 0.0, 0, 1), None),
             (cem(8, 10, 5, PerDim::Scalar(25.0)), None),
             (gradient(5, 3), None),
         ],
@@ -323,16 +330,17 @@ fn flops_per_row(layers: &[usize]) -> f64 {
 fn flops_per_plan(cfg: &PlannerConfig, layers: &[usize]) -> f64 {
     let row = flops_per_row(layers);
     match cfg {
-        // The refinement's steps at least once each, forward and back (its retries after
-        // a rise are not counted).
+        // The refinement's steps at least once each, forward and back, for each refined
+        // candidate (its retries after a rise are not counted).
         PlannerConfig::RandomShooting {
             horizon,
             samples,
             refine_steps,
+            refine_candidates,
             ..
         } => {
             let refine = if *refine_steps > 0 {
-                2 * (refine_steps + 1)
+                2 * (refine_steps + 1) * refine_candidates
             } else {
                 0
             };
@@ -355,6 +363,7 @@ fn setting(cfg: &PlannerConfig) -> String {
             samples,
             hold,
             refine_steps,
+            refine_candidates,
             ..
         } => {
             let hold = if *hold > 0.0 {
@@ -362,7 +371,9 @@ fn setting(cfg: &PlannerConfig) -> String {
             } else {
                 String::new()
             };
-            let refine = if *refine_steps > 0 {
+            let refine = if *refine_steps > 0 && *refine_candidates > 1 {
+                format!(" refine={refine_steps}x{refine_candidates}")
+            } else if *refine_steps > 0 {
                 format!(" refine={refine_steps}")
             } else {
                 String::new()

@@ -61,10 +61,11 @@ fn report_covers_every_planner_with_exact_flops() {
             .map(|p| p.flops_per_plan)
     };
     // 2 · (39·64 + 64·32) = 9088 FLOPs per row; the insertion configs' 9 refinement
-    // steps count forward and back once each, and once more for the starting point.
+    // steps count forward and back once each, and once more for the starting point, for
+    // each of the 4 refined candidates.
     assert_eq!(
         flops("insertion", "random_shooting"),
-        Some(9088.0 * (2000.0 + 2.0 * 10.0) * 10.0)
+        Some(9088.0 * (2000.0 + 4.0 * 2.0 * 10.0) * 10.0)
     );
     assert_eq!(
         flops("insertion", "cem"),

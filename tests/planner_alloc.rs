@@ -94,6 +94,8 @@ fn plan_allocates_only_its_result() {
             // And the insertion-shooting configs' refinement: its gradient steps too.
             refine_steps: 9,
             refine_learning_rate: 0.5,
+            // Four candidates refined, as insertion-shooting's refine_candidates.
+            refine_candidates: 4,
         },
         PlannerConfig::Cem {
             horizon: 10,

@@ -134,6 +134,7 @@ fn configs(horizon: usize) -> Vec<PlannerConfig> {
         hold,
         refine_steps,
         refine_learning_rate: 0.5,
+        refine_candidates: 1,
     };
     vec![
         shooting(0.0, 0),
@@ -466,6 +467,65 @@ fn shooting_refinement_lowers_the_chosen_sequences_cost_and_never_raises_it() {
         let p = point_mass_shooting(h, k, 4, false);
         assert!(p.with_refine(3, lr).is_err(), "{lr}");
     }
+}
+
+#[test]
+fn refining_more_candidates_never_raises_the_plans_cost_and_sometimes_lowers_it() {
+    let model = Linear::point_mass(0.1);
+    let c = point_mass_cost();
+    let (h, k) = (8, 30);
+    // One step from a large step size, halved until the cost falls: each candidate gets
+    // its own step, so the cheapest draw is often not the cheapest after its refinement.
+    let shooting = |n: usize, warm: bool| {
+        point_mass_shooting(h, k, 4, warm)
+            .with_refine(1, 8.0)
+            .and_then(|p| p.with_refine_candidates(n))
+            .expect("refine")
+    };
+    for warm in [false, true] {
+        let (mut one, mut four) = (shooting(1, warm), shooting(4, warm));
+        let mut x = [1.0f32, 0.3];
+        let mut lower = 0;
+        for i in 0..40 {
+            // The same draws (one seed; the refinement draws nothing); with warm start both
+            // carry over their own plans, so the four-candidate planner's is reset to the
+            // one-candidate planner's state every tenth step only.
+            if i % 10 == 0 {
+                one.reset();
+                four.reset();
+            }
+            let p1 = one.plan(&model, &c, &x).expect("plan");
+            let p4 = four.plan(&model, &c, &x).expect("plan");
+            if !warm || i % 10 == 0 {
+                // The same candidates and more: never a dearer plan.
+                assert!(
+                    p4.predicted_cost <= p1.predicted_cost,
+                    "{i}: {p4:?} vs {p1:?}"
+                );
+            }
+            if p4.predicted_cost < p1.predicted_cost - 1e-5 {
+                lower += 1;
+            }
+            assert!(p4.action.iter().all(|u| (-2.0..=2.0).contains(u)), "{p4:?}");
+            if warm {
+                // The plan is the chosen sequence's first action and that sequence's cost.
+                let seq = four
+                    .sequence()
+                    .expect("warm start keeps the sequence")
+                    .to_vec();
+                assert_eq!(p4.action[..], seq[..1]);
+                let v = sequence_cost(&model, &c, &x, &seq);
+                assert!((p4.predicted_cost - v).abs() < 1e-4, "{i}: {v} vs {p4:?}");
+            }
+            x = [x[0] + 0.1 * x[1], x[1] + 0.1 * p4.action[0]];
+        }
+        assert!(lower >= 10, "warm {warm}: lower in {lower} of 40");
+    }
+    // No candidate at all is a config error.
+    assert!(point_mass_shooting(h, k, 4, false)
+        .with_refine(1, 0.05)
+        .and_then(|p| p.with_refine_candidates(0))
+        .is_err());
 }
 
 #[test]

@@ -61,6 +61,8 @@ fn plans_do_not_depend_on_the_thread_count() {
             // draws): the draws and the refined plan must both not depend on it.
             refine_steps: 9,
             refine_learning_rate: 0.5,
+            // Four candidates refined, as insertion-shooting's refine_candidates.
+            refine_candidates: 4,
         },
         PlannerConfig::Cem {
             horizon: 5,

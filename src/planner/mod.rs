@@ -160,6 +160,11 @@ pub enum PlannerConfig {
         /// after every step that would raise the cost. Default 0.5.
         #[serde(default = "default_lr")]
         refine_learning_rate: f32,
+        /// With the refinement on, how many of the cheapest sequences (the carried-over
+        /// one among them, with warm start) are refined; the one cheapest after its
+        /// refinement gives the action. Default 1: the cheapest only.
+        #[serde(default = "default_candidates")]
+        refine_candidates: usize,
     },
     /// Cross-entropy method, Algorithm 4.
     Cem {
@@ -238,6 +243,9 @@ fn default_steps() -> usize {
 }
 fn default_lr() -> f32 {
     0.5
+}
+fn default_candidates() -> usize {
+    1
 }
 
 /// Action bounds, checked: same length, finite, lo ≤ hi.
@@ -371,6 +379,7 @@ pub fn build(
             hold,
             refine_steps,
             refine_learning_rate,
+            refine_candidates,
         } => Box::new(
             RandomShooting::new(
                 bounds,
@@ -382,7 +391,8 @@ pub fn build(
                 *warm_start,
             )?
             .with_hold(*hold)?
-            .with_refine(*refine_steps, *refine_learning_rate)?,
+            .with_refine(*refine_steps, *refine_learning_rate)?
+            .with_refine_candidates(*refine_candidates)?,
         ),
         PlannerConfig::Cem {
             horizon,

@@ -24,7 +24,10 @@
 //! then improved by a few projected gradient steps on the same cost through the same
 //! model ([`GradientDescent::refine`], each step kept only if the predicted cost falls),
 //! and the action is the refined sequence's first. The K draws find where to push; the
-//! gradient sets how hard, which the best of K uniform draws leaves to chance.
+//! gradient sets how hard, which the best of K uniform draws leaves to chance. With
+//! `refine_candidates` n > 1 the n cheapest sequences (the carried-over one among them,
+//! with warm start) are each refined, and the one cheapest after its refinement gives
+//! the action: the cheapest draw is not always the one the gradient improves most.
 
 use rand::{RngCore, SeedableRng};
 use rand_pcg::Pcg64Mcg;
@@ -32,8 +35,7 @@ use rand_pcg::Pcg64Mcg;
 use super::population::{Lanes, Population, Sampler, LANES};
 use super::rollout::FoldedSet;
 use super::{
-    argmin_finite, check_dims, Bounds, Dynamics, Fallback, GradientDescent, PerDim, Plan,
-    PlanError, Planner,
+    check_dims, Bounds, Dynamics, Fallback, GradientDescent, PerDim, Plan, PlanError, Planner,
 };
 use crate::cost::Cost;
 
@@ -137,15 +139,24 @@ pub struct RandomShooting {
     one_cost: Vec<f32>,
     /// The gradient refinement of the chosen sequence, if on (module docs).
     refine: Option<Refine>,
+    /// The plan's candidates, (predicted cost, draw or [`PREVIOUS`]), cheapest first.
+    top: Vec<(f32, usize)>,
+    /// A candidate's sequence, being refined (H × m).
+    seq: Vec<f32>,
+    /// The sequence the action is taken from (H × m).
+    chosen: Vec<f32>,
 }
+
+/// The candidate that is the previous plan carried over, not one of the draws.
+const PREVIOUS: usize = usize::MAX;
 
 /// Gradient steps on the chosen sequence (see [`RandomShooting::with_refine`]).
 #[derive(Debug)]
 struct Refine {
     /// Holds the number of steps and the first step size.
     gd: GradientDescent,
-    /// The chosen sequence being refined (H × m).
-    seq: Vec<f32>,
+    /// How many of the cheapest candidates are refined (at least 1).
+    candidates: usize,
 }
 
 impl RandomShooting {
@@ -165,12 +176,27 @@ impl RandomShooting {
         self.refine = if steps == 0 {
             None
         } else {
-            let m = self.bounds.dim();
             Some(Refine {
                 gd: GradientDescent::new(self.bounds.clone(), self.horizon, steps, learning_rate)?,
-                seq: vec![0.0; self.horizon * m],
+                candidates: 1,
             })
         };
+        Ok(self)
+    }
+
+    /// With the refinement on, the `n` (at least 1) cheapest candidates are refined, and
+    /// the one cheapest after its refinement gives the action (module docs); without it,
+    /// `n` is checked but has no effect.
+    pub fn with_refine_candidates(mut self, n: usize) -> Result<RandomShooting, PlanError> {
+        if n == 0 {
+            return Err(PlanError::Config(
+                "random_shooting: refine_candidates must be at least 1".into(),
+            ));
+        }
+        if let Some(r) = self.refine.as_mut() {
+            r.candidates = n;
+            self.top.reserve(n + 1);
+        }
         Ok(self)
     }
 
@@ -241,6 +267,9 @@ impl RandomShooting {
             horizon,
             rng: Pcg64Mcg::seed_from_u64(seed),
             refine: None,
+            top: Vec::with_capacity(2),
+            seq: vec![0.0; horizon * m],
+            chosen: vec![0.0; horizon * m],
         })
     }
 
@@ -271,52 +300,65 @@ impl Planner for RandomShooting {
         let model = self.folded.load(model);
         pop.sample_and_evaluate(model, cost, x0, seed, &self.uniform);
         let (m, h) = (self.bounds.dim(), self.horizon);
-        let best = argmin_finite(pop.costs()).map(|j| (j, pop.costs()[j]));
-        // The previous plan, one step on: kept if nothing fresh beats it.
-        let mut kept_prev = None;
+        // The candidates: the cheapest `k` of the draws and (with warm start) the previous
+        // plan one step on, cheapest first; the previous plan goes before a draw of equal
+        // cost, a draw before a later draw of equal cost.
+        let k = self.refine.as_ref().map_or(1, |r| r.candidates);
+        let top = &mut self.top;
+        top.clear();
+        let mut offer = |c: f32, j: usize, before_equal: bool| {
+            let at = top.partition_point(|&(o, _)| o < c || (!before_equal && o == c));
+            if at < k {
+                top.insert(at, (c, j));
+                top.truncate(k);
+            }
+        };
+        for (j, &c) in pop.costs().iter().enumerate() {
+            if c.is_finite() {
+                offer(c, j, false);
+            }
+        }
         if self.warm {
             self.prev.copy_within(m.., 0);
             self.prev[(h - 1) * m..].copy_from_slice(&self.safe);
             let scratch = pop.scratch();
             model.costs(cost, x0, &self.prev, 1, h, m, &mut self.one_cost, scratch);
             let c = self.one_cost[0];
-            kept_prev = (c.is_finite() && best.is_none_or(|(_, b)| c <= b)).then_some(c);
+            if c.is_finite() {
+                offer(c, PREVIOUS, true);
+            }
         }
-        let mut action = vec![0.0; m];
-        let mut predicted_cost = match (kept_prev, best) {
-            (Some(c), _) => {
-                action.copy_from_slice(&self.prev[..m]);
-                if let Some(r) = self.refine.as_mut() {
-                    r.seq.copy_from_slice(&self.prev);
-                }
-                c
+        if top.is_empty() {
+            self.warm = false;
+            return Ok(self.bounds.fallback(Fallback::NonFiniteCost));
+        }
+        // Each candidate as it is, or refined; the cheapest result gives the action.
+        let mut predicted_cost = f32::INFINITY;
+        for (i, &(c, j)) in top.iter().enumerate() {
+            let seq = &mut self.seq;
+            if j == PREVIOUS {
+                seq.copy_from_slice(&self.prev);
+            } else {
+                pop.sequence(j, seq);
             }
-            (None, Some((j, c))) => {
-                pop.first_action(j, &mut action);
-                if self.warm_start {
-                    pop.sequence(j, &mut self.prev);
-                    self.warm = true;
-                }
-                if let Some(r) = self.refine.as_mut() {
-                    pop.sequence(j, &mut r.seq);
-                }
-                c
-            }
-            (None, None) => {
-                self.warm = false;
-                return Ok(self.bounds.fallback(Fallback::NonFiniteCost));
-            }
-        };
-        if let Some(r) = self.refine.as_mut() {
-            if let Some((kept, v)) = r.gd.refine(model_in, cost, x0, &mut r.seq)? {
-                if kept > 0 {
-                    action.copy_from_slice(&r.seq[..m]);
-                    predicted_cost = v;
-                    if self.warm_start {
-                        self.prev.copy_from_slice(&r.seq);
+            let mut v = c;
+            if let Some(r) = self.refine.as_mut() {
+                if let Some((kept, vr)) = r.gd.refine(model_in, cost, x0, seq)? {
+                    if kept > 0 {
+                        v = vr;
                     }
                 }
             }
+            // The first candidate, or a later one that is strictly cheaper.
+            if i == 0 || v < predicted_cost {
+                predicted_cost = v;
+                self.chosen.copy_from_slice(seq);
+            }
+        }
+        let action = self.chosen[..m].to_vec();
+        if self.warm_start {
+            self.prev.copy_from_slice(&self.chosen);
+            self.warm = true;
         }
         Ok(Plan {
             action,
