@@ -371,12 +371,10 @@ fn setting(cfg: &PlannerConfig) -> String {
             } else {
                 String::new()
             };
-            let refine = if *refine_steps > 0 && *refine_candidates > 1 {
-                format!(" refine={refine_steps}x{refine_candidates}")
-            } else if *refine_steps > 0 {
-                format!(" refine={refine_steps}")
-            } else {
-                String::new()
+            let refine = match (*refine_steps, *refine_candidates) {
+                (0, _) => String::new(),
+                (steps, 1) => format!(" refine={steps}"),
+                (steps, n) => format!(" refine={steps}x{n}"),
             };
             format!("K={samples} H={horizon}{hold}{refine}")
         }

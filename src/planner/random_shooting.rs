@@ -139,6 +139,9 @@ pub struct RandomShooting {
     one_cost: Vec<f32>,
     /// The gradient refinement of the chosen sequence, if on (module docs).
     refine: Option<Refine>,
+    /// How many of the cheapest candidates are refined when the refinement is on (at
+    /// least 1; module docs).
+    candidates: usize,
     /// The plan's candidates, (predicted cost, draw or [`PREVIOUS`]), cheapest first.
     top: Vec<(f32, usize)>,
     /// A candidate's sequence, being refined (H × m).
@@ -155,8 +158,6 @@ const PREVIOUS: usize = usize::MAX;
 struct Refine {
     /// Holds the number of steps and the first step size.
     gd: GradientDescent,
-    /// How many of the cheapest candidates are refined (at least 1).
-    candidates: usize,
 }
 
 impl RandomShooting {
@@ -178,7 +179,6 @@ impl RandomShooting {
         } else {
             Some(Refine {
                 gd: GradientDescent::new(self.bounds.clone(), self.horizon, steps, learning_rate)?,
-                candidates: 1,
             })
         };
         Ok(self)
@@ -186,17 +186,15 @@ impl RandomShooting {
 
     /// With the refinement on, the `n` (at least 1) cheapest candidates are refined, and
     /// the one cheapest after its refinement gives the action (module docs); without it,
-    /// `n` is checked but has no effect.
+    /// `n` is checked but has no effect. Either order with [`Self::with_refine`].
     pub fn with_refine_candidates(mut self, n: usize) -> Result<RandomShooting, PlanError> {
         if n == 0 {
             return Err(PlanError::Config(
                 "random_shooting: refine_candidates must be at least 1".into(),
             ));
         }
-        if let Some(r) = self.refine.as_mut() {
-            r.candidates = n;
-            self.top.reserve(n + 1);
-        }
+        self.candidates = n;
+        self.top.reserve(n + 1);
         Ok(self)
     }
 
@@ -267,6 +265,7 @@ impl RandomShooting {
             horizon,
             rng: Pcg64Mcg::seed_from_u64(seed),
             refine: None,
+            candidates: 1,
             top: Vec::with_capacity(2),
             seq: vec![0.0; horizon * m],
             chosen: vec![0.0; horizon * m],
@@ -303,7 +302,11 @@ impl Planner for RandomShooting {
         // The candidates: the cheapest `k` of the draws and (with warm start) the previous
         // plan one step on, cheapest first; the previous plan goes before a draw of equal
         // cost, a draw before a later draw of equal cost.
-        let k = self.refine.as_ref().map_or(1, |r| r.candidates);
+        let k = if self.refine.is_some() {
+            self.candidates
+        } else {
+            1
+        };
         let top = &mut self.top;
         top.clear();
         let mut offer = |c: f32, j: usize, before_equal: bool| {
@@ -335,15 +338,14 @@ impl Planner for RandomShooting {
         // Each candidate as it is, or refined; the cheapest result gives the action.
         let mut predicted_cost = f32::INFINITY;
         for (i, &(c, j)) in top.iter().enumerate() {
-            let seq = &mut self.seq;
             if j == PREVIOUS {
-                seq.copy_from_slice(&self.prev);
+                self.seq.copy_from_slice(&self.prev);
             } else {
-                pop.sequence(j, seq);
+                pop.sequence(j, &mut self.seq);
             }
             let mut v = c;
             if let Some(r) = self.refine.as_mut() {
-                if let Some((kept, vr)) = r.gd.refine(model_in, cost, x0, seq)? {
+                if let Some((kept, vr)) = r.gd.refine(model_in, cost, x0, &mut self.seq)? {
                     if kept > 0 {
                         v = vr;
                     }
@@ -352,7 +354,7 @@ impl Planner for RandomShooting {
             // The first candidate, or a later one that is strictly cheaper.
             if i == 0 || v < predicted_cost {
                 predicted_cost = v;
-                self.chosen.copy_from_slice(seq);
+                std::mem::swap(&mut self.seq, &mut self.chosen);
             }
         }
         let action = self.chosen[..m].to_vec();
