@@ -253,6 +253,9 @@ fn cem(horizon: usize, samples: usize, elites: usize, init_var: PerDim) -> Plann
         init_var,
         alpha: 0.0,
         threads: 1,
+        refine_steps: 0,
+        refine_learning_rate: 0.5,
+        refine_candidates: 1,
     }
 }
 

@@ -106,6 +106,11 @@ fn plan_allocates_only_its_result() {
             init_var: PerDim::Scalar(1.0),
             alpha: 0.0,
             threads: 1,
+            // The gradient refinement of the mean and three elites (CEM-GD): its steps
+            // must not allocate either.
+            refine_steps: 9,
+            refine_learning_rate: 2.0,
+            refine_candidates: 4,
         },
         PlannerConfig::Gradient {
             horizon: 10,

@@ -149,6 +149,9 @@ fn configs(horizon: usize) -> Vec<PlannerConfig> {
             init_var: PerDim::Scalar(1.0),
             alpha: 0.0,
             threads: 1,
+            refine_steps: 0,
+            refine_learning_rate: 0.5,
+            refine_candidates: 1,
         },
         PlannerConfig::Gradient {
             horizon,
@@ -526,6 +529,83 @@ fn refining_more_candidates_never_raises_the_plans_cost_and_sometimes_lowers_it(
         .with_refine(1, 0.05)
         .and_then(|p| p.with_refine_candidates(0))
         .is_err());
+}
+
+#[test]
+fn cem_refinement_lowers_the_means_cost_and_more_candidates_never_raise_it() {
+    let model = Linear::point_mass(0.1);
+    let c = point_mass_cost();
+    let params = mbmpc::planner::cem::CemParams {
+        horizon: 8,
+        samples: 30,
+        elites: 5,
+        iterations: 2,
+        init_mean: PerDim::Scalar(0.0),
+        init_var: PerDim::Scalar(1.0),
+        alpha: 0.0,
+    };
+    let cem = |steps: usize, lr: f32, n: usize| {
+        let bounds = Bounds::new(&[-2.0], &[2.0]).expect("bounds");
+        Cem::new(bounds, params.clone(), 4, 1)
+            .and_then(|p| p.with_refine(steps, lr))
+            .and_then(|p| p.with_refine_candidates(n))
+            .expect("cem")
+    };
+    let (mut plain, mut refined) = (cem(0, 0.5, 1), cem(3, 0.5, 1));
+    // One step from a large step size, halved until the cost falls: each candidate gets
+    // its own step, so the mean is often not the cheapest after its refinement.
+    let (mut one, mut four) = (cem(1, 8.0, 1), cem(1, 8.0, 4));
+    let (mut lower, mut lower4) = (0, 0);
+    for i in 0..40 {
+        let x = [1.0 - 0.05 * i as f32, 0.3 - 0.02 * i as f32];
+        // The same samples (one seed; the refinement draws nothing), each planner's
+        // previous mean forgotten: the refinement starts from the plain planner's mean.
+        for p in [&mut plain, &mut refined, &mut one, &mut four] {
+            p.reset();
+        }
+        let p0 = plain.plan(&model, &c, &x).expect("plan");
+        let p1 = refined.plan(&model, &c, &x).expect("plan");
+        assert!(
+            p1.predicted_cost <= p0.predicted_cost + 1e-5,
+            "{i}: {p1:?} vs {p0:?}"
+        );
+        if p1.predicted_cost < p0.predicted_cost - 1e-4 {
+            lower += 1;
+        }
+        // The plan is the refined mean's first action and its cost, within bounds; the
+        // refined mean is what the next call starts from.
+        let mean = refined.mean().to_vec();
+        assert_eq!(p1.action[..], mean[..1]);
+        assert!(mean.iter().all(|u| (-2.0..=2.0).contains(u)), "{mean:?}");
+        assert!((p1.predicted_cost - sequence_cost(&model, &c, &x, &mean)).abs() < 1e-4);
+        assert_eq!(&refined.warm_start_mean()[..7], &mean[1..]);
+        // The mean and three elites refined: never a dearer plan than the mean alone.
+        let q1 = one.plan(&model, &c, &x).expect("plan");
+        let q4 = four.plan(&model, &c, &x).expect("plan");
+        assert!(
+            q4.predicted_cost <= q1.predicted_cost,
+            "{i}: {q4:?} vs {q1:?}"
+        );
+        if q4.predicted_cost < q1.predicted_cost - 1e-5 {
+            lower4 += 1;
+        }
+        let mean4 = four.mean().to_vec();
+        assert_eq!(q4.action[..], mean4[..1]);
+        let v4 = sequence_cost(&model, &c, &x, &mean4);
+        assert!((q4.predicted_cost - v4).abs() < 1e-4, "{i}: {v4} vs {q4:?}");
+    }
+    // Two CEM iterations over 30 samples leave room: the gradient improves on nearly
+    // every mean, and an elite sometimes ends cheaper than the refined mean.
+    assert!(lower >= 30, "lower in {lower} of 40");
+    assert!(lower4 >= 15, "four candidates lower in {lower4} of 40");
+    // A step size that is not positive, or no candidate at all, is a config error.
+    let bounds = || Bounds::new(&[-2.0], &[2.0]).expect("bounds");
+    for lr in [0.0, -1.0, f32::NAN] {
+        let p = Cem::new(bounds(), params.clone(), 4, 1).expect("cem");
+        assert!(p.with_refine(3, lr).is_err(), "{lr}");
+    }
+    let p = Cem::new(bounds(), params.clone(), 4, 1).expect("cem");
+    assert!(p.with_refine_candidates(0).is_err());
 }
 
 #[test]

@@ -73,6 +73,9 @@ fn plans_do_not_depend_on_the_thread_count() {
             init_var: PerDim::Scalar(4.0),
             alpha: 0.1,
             threads: 1,
+            refine_steps: 0,
+            refine_learning_rate: 0.5,
+            refine_candidates: 1,
         },
     ];
     for cfg in &cfgs {

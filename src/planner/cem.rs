@@ -11,11 +11,19 @@
 //!
 //! The sampling, the batched rollout and the threads are `Population`'s (`planner/population.rs`); this file is
 //! the algorithm: sample around the mean, score, refit to the elites, repeat.
+//!
+//! Gradient refinement (a choice beyond the thesis' Algorithm 4, after Huang et al. 2021's
+//! CEM-GD; off by default): after the last iteration, the final mean and the `n − 1`
+//! cheapest elites of that iteration are each refined by gradient steps through the model
+//! ([`GradientDescent::refine`], each step kept only if the predicted cost falls), and the
+//! one cheapest after its refinement becomes the mean: it gives the action and the next
+//! call's warm start. CEM finds the basin; the gradient goes down it.
 
 use rand::{RngCore, SeedableRng};
 use rand_distr::{Distribution, StandardNormal};
 use rand_pcg::Pcg64Mcg;
 
+use super::gradient::GradientDescent;
 use super::population::{Lanes, Population, Sampler};
 use super::rollout::FoldedSet;
 use super::{
@@ -88,7 +96,19 @@ pub struct Cem {
     order: Vec<usize>,
     /// The elites' sequences of the current iteration, e × H × m.
     elite_seqs: Vec<f32>,
+    /// The predicted costs of `elite_seqs`, in the same order.
+    elite_costs: Vec<f32>,
     one_cost: Vec<f32>,
+    /// The gradient refinement of the final mean and elites, if on (module docs).
+    refine: Option<GradientDescent>,
+    /// How many sequences are refined when the refinement is on: the mean and the
+    /// `candidates − 1` cheapest elites (at least 1).
+    candidates: usize,
+    /// The last iteration's elites (indices into `elite_seqs`), cheapest first.
+    ranked: Vec<usize>,
+    /// A sequence being refined, and the cheapest refined so far (H × m each).
+    seq: Vec<f32>,
+    chosen: Vec<f32>,
 }
 
 impl Cem {
@@ -134,12 +154,55 @@ impl Cem {
             population: Population::new(p.samples, h, m, threads),
             order: (0..p.samples).collect(),
             elite_seqs: vec![0.0; p.elites * h * m],
+            elite_costs: vec![0.0; p.elites],
             folded: FoldedSet::default(),
             one_cost: vec![0.0; 1],
+            refine: None,
+            candidates: 1,
+            ranked: Vec::with_capacity(p.elites),
+            seq: vec![0.0; h * m],
+            chosen: vec![0.0; h * m],
             bounds,
         };
         cem.reset();
         Ok(cem)
+    }
+
+    /// The planner with the final mean (and, with [`Self::with_refine_candidates`], the
+    /// cheapest elites) refined by up to `steps` gradient steps of `learning_rate` (action
+    /// units per unit of dV/du), each kept only if the predicted cost falls (module docs);
+    /// `steps` 0 leaves it off.
+    pub fn with_refine(mut self, steps: usize, learning_rate: f32) -> Result<Cem, PlanError> {
+        if !(learning_rate.is_finite() && learning_rate > 0.0) {
+            return Err(PlanError::Config(
+                "cem: refine_learning_rate must be finite and > 0".into(),
+            ));
+        }
+        self.refine = if steps == 0 {
+            None
+        } else {
+            Some(GradientDescent::new(
+                self.bounds.clone(),
+                self.horizon,
+                steps,
+                learning_rate,
+            )?)
+        };
+        Ok(self)
+    }
+
+    /// With the refinement on, `n` (at least 1) sequences are refined: the final mean and
+    /// the last iteration's `n − 1` cheapest elites (at most all of them); the one
+    /// cheapest after its refinement becomes the mean (module docs). Without it, `n` is
+    /// checked but has no effect. Either order with [`Self::with_refine`].
+    pub fn with_refine_candidates(mut self, n: usize) -> Result<Cem, PlanError> {
+        if n == 0 {
+            return Err(PlanError::Config(
+                "cem: refine_candidates must be at least 1".into(),
+            ));
+        }
+        self.candidates = n;
+        Ok(self)
     }
 
     /// The mean sequence (H × m): after a plan, the solution it took its action from.
@@ -157,6 +220,63 @@ impl Cem {
         let mut out = self.mean[m..].to_vec();
         out.extend_from_slice(&self.init_mean);
         out
+    }
+}
+
+impl Cem {
+    /// The refinement (module docs): refines the mean (predicted cost `mean_cost`) and
+    /// the `candidates − 1` cheapest of the `n_last` elites in `elite_seqs`, puts the
+    /// cheapest result in `mean` and returns its predicted cost (infinite if none was
+    /// finite, the mean then left as it was).
+    fn refine_mean(
+        &mut self,
+        model: &dyn Dynamics,
+        cost: &Cost,
+        x0: &[f32],
+        mean_cost: f32,
+        n_last: usize,
+    ) -> Result<f32, PlanError> {
+        let Some(gd) = self.refine.as_mut() else {
+            return Ok(mean_cost);
+        };
+        let hm = self.mean.len();
+        let costs = &self.elite_costs[..n_last];
+        self.ranked.clear();
+        self.ranked.extend(0..n_last);
+        self.ranked
+            .sort_unstable_by(|a, b| costs[*a].total_cmp(&costs[*b]));
+        self.ranked.truncate(self.candidates - 1);
+        let mut best = f32::INFINITY;
+        // The mean first, then the elites cheapest first; a later one replaces the
+        // best so far only if strictly cheaper after its refinement.
+        for i in 0..=self.ranked.len() {
+            let c = if i == 0 {
+                self.seq.copy_from_slice(&self.mean);
+                mean_cost
+            } else {
+                let e = self.ranked[i - 1];
+                self.seq
+                    .copy_from_slice(&self.elite_seqs[e * hm..(e + 1) * hm]);
+                costs[e]
+            };
+            if !c.is_finite() {
+                continue;
+            }
+            let mut v = c;
+            if let Some((kept, vr)) = gd.refine(model, cost, x0, &mut self.seq)? {
+                if kept > 0 {
+                    v = vr;
+                }
+            }
+            if v < best {
+                best = v;
+                std::mem::swap(&mut self.seq, &mut self.chosen);
+            }
+        }
+        if best.is_finite() {
+            self.mean.copy_from_slice(&self.chosen);
+        }
+        Ok(best)
     }
 }
 
@@ -183,8 +303,11 @@ impl Planner for Cem {
         for t in 0..h {
             self.var[t * m..(t + 1) * m].copy_from_slice(&self.init_var);
         }
+        let model_in = model;
         let model = self.folded.load(model);
         let mut best: Option<(f32, usize)> = None;
+        // How many of `elite_seqs` hold this call's last refit's elites.
+        let mut n_last = 0;
         for _ in 0..self.iterations {
             // Sample: u = mean + sqrt(var) · N(0, 1), clipped to the bounds; roll out.
             for (sd, var) in self.sd.iter_mut().zip(&self.var) {
@@ -218,9 +341,13 @@ impl Planner for Cem {
                 break;
             }
             let hm = h * m;
+            for (&i, c) in self.order.iter().zip(self.elite_costs.iter_mut()) {
+                *c = costs[i];
+            }
             for (&i, seq) in self.order.iter().zip(self.elite_seqs.chunks_exact_mut(hm)) {
                 pop.sequence(i, seq);
             }
+            n_last = n_elites;
             let elites = &self.elite_seqs[..n_elites * hm];
             // Refit: the elites' mean and (population) variance per step and dimension.
             let inv = 1.0 / n_elites as f32;
@@ -243,7 +370,10 @@ impl Planner for Cem {
         let scratch = self.population.scratch();
         model.costs(cost, x0, &self.mean, 1, h, m, &mut self.one_cost, scratch);
         self.warm = true;
-        let mean_cost = self.one_cost[0];
+        let mut mean_cost = self.one_cost[0];
+        if self.refine.is_some() {
+            mean_cost = self.refine_mean(model_in, cost, x0, mean_cost, n_last)?;
+        }
         if mean_cost.is_finite() {
             return Ok(Plan {
                 action: self.mean[..m].to_vec(),

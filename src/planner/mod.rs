@@ -195,6 +195,21 @@ pub enum PlannerConfig {
         /// plan does not depend on it. Default 1.
         #[serde(default = "default_threads")]
         threads: usize,
+        /// Gradient steps that refine the final mean (and the cheapest elites) through
+        /// the model, each kept only if the predicted cost falls (a choice beyond the
+        /// thesis' Algorithm 4, after Huang et al. 2021's CEM-GD; see `planner/cem.rs`).
+        /// Default 0: off, the final mean's first action as it is.
+        #[serde(default)]
+        refine_steps: usize,
+        /// The refinement's first step size γ (action units per unit of dV/du), halved
+        /// after every step that would raise the cost. Default 0.5.
+        #[serde(default = "default_lr")]
+        refine_learning_rate: f32,
+        /// With the refinement on, how many sequences are refined: the final mean and
+        /// the last iteration's `refine_candidates − 1` cheapest elites; the one cheapest
+        /// after its refinement becomes the mean. Default 1: the mean only.
+        #[serde(default = "default_candidates")]
+        refine_candidates: usize,
     },
     /// Gradient descent through the rollout, Algorithm 2.
     Gradient {
@@ -403,20 +418,27 @@ pub fn build(
             init_var,
             alpha,
             threads,
-        } => Box::new(Cem::new(
-            bounds,
-            cem::CemParams {
-                horizon: *horizon,
-                samples: *samples,
-                elites: *elites,
-                iterations: *iterations,
-                init_mean: init_mean.clone(),
-                init_var: init_var.clone(),
-                alpha: *alpha,
-            },
-            seed,
-            *threads,
-        )?),
+            refine_steps,
+            refine_learning_rate,
+            refine_candidates,
+        } => Box::new(
+            Cem::new(
+                bounds,
+                cem::CemParams {
+                    horizon: *horizon,
+                    samples: *samples,
+                    elites: *elites,
+                    iterations: *iterations,
+                    init_mean: init_mean.clone(),
+                    init_var: init_var.clone(),
+                    alpha: *alpha,
+                },
+                seed,
+                *threads,
+            )?
+            .with_refine(*refine_steps, *refine_learning_rate)?
+            .with_refine_candidates(*refine_candidates)?,
+        ),
         PlannerConfig::Gradient {
             horizon,
             steps,
