@@ -173,21 +173,8 @@ impl Cem {
     /// units per unit of dV/du), each kept only if the predicted cost falls (module docs);
     /// `steps` 0 leaves it off.
     pub fn with_refine(mut self, steps: usize, learning_rate: f32) -> Result<Cem, PlanError> {
-        if !(learning_rate.is_finite() && learning_rate > 0.0) {
-            return Err(PlanError::Config(
-                "cem: refine_learning_rate must be finite and > 0".into(),
-            ));
-        }
-        self.refine = if steps == 0 {
-            None
-        } else {
-            Some(GradientDescent::new(
-                self.bounds.clone(),
-                self.horizon,
-                steps,
-                learning_rate,
-            )?)
-        };
+        self.refine =
+            GradientDescent::refiner("cem", &self.bounds, self.horizon, steps, learning_rate)?;
         Ok(self)
     }
 
@@ -196,12 +183,7 @@ impl Cem {
     /// cheapest after its refinement becomes the mean (module docs). Without it, `n` is
     /// checked but has no effect. Either order with [`Self::with_refine`].
     pub fn with_refine_candidates(mut self, n: usize) -> Result<Cem, PlanError> {
-        if n == 0 {
-            return Err(PlanError::Config(
-                "cem: refine_candidates must be at least 1".into(),
-            ));
-        }
-        self.candidates = n;
+        self.candidates = GradientDescent::check_candidates("cem", n)?;
         Ok(self)
     }
 
@@ -341,8 +323,10 @@ impl Planner for Cem {
                 break;
             }
             let hm = h * m;
-            for (&i, c) in self.order.iter().zip(self.elite_costs.iter_mut()) {
-                *c = costs[i];
+            if self.refine.is_some() {
+                for (&i, c) in self.order.iter().zip(self.elite_costs.iter_mut()) {
+                    *c = costs[i];
+                }
             }
             for (&i, seq) in self.order.iter().zip(self.elite_seqs.chunks_exact_mut(hm)) {
                 pop.sequence(i, seq);

@@ -49,6 +49,38 @@ pub struct GradientDescent {
 }
 
 impl GradientDescent {
+    /// The refinement another planner (`planner`, for the messages) runs on its chosen
+    /// sequences: `None` with `steps` 0, else up to `steps` steps from `learning_rate`,
+    /// which must be finite and > 0. `candidates`, how many sequences it refines, must
+    /// be at least 1 (checked here for both random shooting and CEM).
+    pub(super) fn refiner(
+        planner: &str,
+        bounds: &Bounds,
+        horizon: usize,
+        steps: usize,
+        learning_rate: f32,
+    ) -> Result<Option<GradientDescent>, PlanError> {
+        if !(learning_rate.is_finite() && learning_rate > 0.0) {
+            return Err(PlanError::Config(format!(
+                "{planner}: refine_learning_rate must be finite and > 0"
+            )));
+        }
+        if steps == 0 {
+            return Ok(None);
+        }
+        GradientDescent::new(bounds.clone(), horizon, steps, learning_rate).map(Some)
+    }
+
+    /// Checks a planner's `refine_candidates` (at least 1), see [`Self::refiner`].
+    pub(super) fn check_candidates(planner: &str, n: usize) -> Result<usize, PlanError> {
+        if n == 0 {
+            return Err(PlanError::Config(format!(
+                "{planner}: refine_candidates must be at least 1"
+            )));
+        }
+        Ok(n)
+    }
+
     /// A planner with horizon H, `steps` gradient steps and learning rate γ.
     pub fn new(
         bounds: Bounds,

@@ -169,18 +169,14 @@ impl RandomShooting {
         steps: usize,
         learning_rate: f32,
     ) -> Result<RandomShooting, PlanError> {
-        if !(learning_rate.is_finite() && learning_rate > 0.0) {
-            return Err(PlanError::Config(
-                "random_shooting: refine_learning_rate must be finite and > 0".into(),
-            ));
-        }
-        self.refine = if steps == 0 {
-            None
-        } else {
-            Some(Refine {
-                gd: GradientDescent::new(self.bounds.clone(), self.horizon, steps, learning_rate)?,
-            })
-        };
+        self.refine = GradientDescent::refiner(
+            "random_shooting",
+            &self.bounds,
+            self.horizon,
+            steps,
+            learning_rate,
+        )?
+        .map(|gd| Refine { gd });
         Ok(self)
     }
 
@@ -188,12 +184,7 @@ impl RandomShooting {
     /// the one cheapest after its refinement gives the action (module docs); without it,
     /// `n` is checked but has no effect. Either order with [`Self::with_refine`].
     pub fn with_refine_candidates(mut self, n: usize) -> Result<RandomShooting, PlanError> {
-        if n == 0 {
-            return Err(PlanError::Config(
-                "random_shooting: refine_candidates must be at least 1".into(),
-            ));
-        }
-        self.candidates = n;
+        self.candidates = GradientDescent::check_candidates("random_shooting", n)?;
         self.top.reserve(n + 1);
         Ok(self)
     }
