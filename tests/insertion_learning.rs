@@ -58,7 +58,9 @@ fn insertion_cem_learns_in_a_ci_sized_run() {
         cmd.arg("--set").arg(set);
     }
     let mut run = ChildGuard::spawn("mbmpc-run", cmd).expect("spawn mbmpc run");
-    if let Err(e) = run.expect_success(Duration::from_secs(100)) {
+    // About 30 s alone in a debug build with the config's CEM-GD (15 s without it); the
+    // suite runs two tests at a time on two cores.
+    if let Err(e) = run.expect_success(Duration::from_secs(180)) {
         panic!("{e}");
     }
 
