@@ -238,12 +238,23 @@ fn shooting(
         warm_start: false,
         hold,
         refine_steps,
-        refine_learning_rate: 0.5,
+        refine_learning_rate: REFINE_LEARNING_RATE,
         refine_candidates,
     }
 }
 
-fn cem(horizon: usize, samples: usize, elites: usize, init_var: PerDim) -> PlannerConfig {
+/// The insertion configs' first step size of the gradient refinement (random shooting's
+/// and CEM's).
+const REFINE_LEARNING_RATE: f32 = 2.0;
+
+fn cem(
+    horizon: usize,
+    samples: usize,
+    elites: usize,
+    init_var: PerDim,
+    refine_steps: usize,
+    refine_candidates: usize,
+) -> PlannerConfig {
     PlannerConfig::Cem {
         horizon,
         samples,
@@ -253,9 +264,9 @@ fn cem(horizon: usize, samples: usize, elites: usize, init_var: PerDim) -> Plann
         init_var,
         alpha: 0.0,
         threads: 1,
-        refine_steps: 0,
-        refine_learning_rate: 0.5,
-        refine_candidates: 1,
+        refine_steps,
+        refine_learning_rate: REFINE_LEARNING_RATE,
+        refine_candidates,
     }
 }
 
@@ -295,12 +306,15 @@ fn tasks(members: usize) -> Result<Vec<Task>, BenchError> {
         planners: vec![
             // insertion-shooting's hold and refinement of its 4 cheapest draws
             (shooting(10, 2000, 0.8, 9, 4), Some(31.6)),
+            // insertion-cem's refinement of its final mean and 3 cheapest elites (CEM-GD)
             (
                 cem(
                     10,
                     200,
                     10,
                     PerDim::Vector(vec![36.0, 36.0, 36.0, 4.0, 1.0, 1.0, 1.0]),
+                    9,
+                    4,
                 ),
                 Some(38.5),
             ),
@@ -317,7 +331,7 @@ fn tasks(members: usize) -> Result<Vec<Task>, BenchError> {
         x0: vec![0.01, -0.02, 0.005, 0.01],
         planners: vec![
             (shooting(8, 20, 0.0, 0, 1), None),
-            (cem(8, 10, 5, PerDim::Scalar(25.0)), None),
+            (cem(8, 10, 5, PerDim::Scalar(25.0), 0, 1), None),
             (gradient(5, 3), None),
         ],
     };
@@ -329,12 +343,30 @@ fn flops_per_row(layers: &[usize]) -> f64 {
     layers.windows(2).map(|w| 2.0 * (w[0] * w[1]) as f64).sum()
 }
 
+/// Rollouts of the gradient refinement: its steps at least once each, forward and back,
+/// and once more for the starting point, for each refined candidate (its retries after a
+/// rise are not counted).
+fn refine_rollouts(steps: usize, candidates: usize) -> usize {
+    if steps > 0 {
+        2 * (steps + 1) * candidates
+    } else {
+        0
+    }
+}
+
+/// The refinement in a setting's name: ` refine=9x4`, or nothing when it is off.
+fn refine_setting(steps: usize, candidates: usize) -> String {
+    match (steps, candidates) {
+        (0, _) => String::new(),
+        (steps, 1) => format!(" refine={steps}"),
+        (steps, n) => format!(" refine={steps}x{n}"),
+    }
+}
+
 /// FLOPs of the matrix products of one plan.
 fn flops_per_plan(cfg: &PlannerConfig, layers: &[usize]) -> f64 {
     let row = flops_per_row(layers);
     match cfg {
-        // The refinement's steps at least once each, forward and back, for each refined
-        // candidate (its retries after a rise are not counted).
         PlannerConfig::RandomShooting {
             horizon,
             samples,
@@ -342,19 +374,20 @@ fn flops_per_plan(cfg: &PlannerConfig, layers: &[usize]) -> f64 {
             refine_candidates,
             ..
         } => {
-            let refine = if *refine_steps > 0 {
-                2 * (refine_steps + 1) * refine_candidates
-            } else {
-                0
-            };
+            let refine = refine_rollouts(*refine_steps, *refine_candidates);
             ((samples + refine) * horizon) as f64 * row
         }
         PlannerConfig::Cem {
             horizon,
             samples,
             iterations,
+            refine_steps,
+            refine_candidates,
             ..
-        } => ((iterations * samples + 1) * horizon) as f64 * row,
+        } => {
+            let refine = refine_rollouts(*refine_steps, *refine_candidates);
+            ((iterations * samples + 1 + refine) * horizon) as f64 * row
+        }
         PlannerConfig::Gradient { horizon, steps, .. } => ((2 * steps + 1) * horizon) as f64 * row,
     }
 }
@@ -374,11 +407,7 @@ fn setting(cfg: &PlannerConfig) -> String {
             } else {
                 String::new()
             };
-            let refine = match (*refine_steps, *refine_candidates) {
-                (0, _) => String::new(),
-                (steps, 1) => format!(" refine={steps}"),
-                (steps, n) => format!(" refine={steps}x{n}"),
-            };
+            let refine = refine_setting(*refine_steps, *refine_candidates);
             format!("K={samples} H={horizon}{hold}{refine}")
         }
         PlannerConfig::Cem {
@@ -386,8 +415,13 @@ fn setting(cfg: &PlannerConfig) -> String {
             samples,
             elites,
             iterations,
+            refine_steps,
+            refine_candidates,
             ..
-        } => format!("{samples}x{iterations} e={elites} H={horizon}"),
+        } => {
+            let refine = refine_setting(*refine_steps, *refine_candidates);
+            format!("{samples}x{iterations} e={elites} H={horizon}{refine}")
+        }
         PlannerConfig::Gradient { horizon, steps, .. } => format!("{steps} steps H={horizon}"),
     }
 }

@@ -62,14 +62,15 @@ fn report_covers_every_planner_with_exact_flops() {
     };
     // 2 · (39·64 + 64·32) = 9088 FLOPs per row; the insertion configs' 9 refinement
     // steps count forward and back once each, and once more for the starting point, for
-    // each of the 4 refined candidates.
+    // each of the 4 refined candidates (random shooting's 4 cheapest draws, CEM's final
+    // mean and 3 cheapest elites).
     assert_eq!(
         flops("insertion", "random_shooting"),
         Some(9088.0 * (2000.0 + 4.0 * 2.0 * 10.0) * 10.0)
     );
     assert_eq!(
         flops("insertion", "cem"),
-        Some(9088.0 * (4.0 * 200.0 + 1.0) * 10.0)
+        Some(9088.0 * (4.0 * 200.0 + 1.0 + 4.0 * 2.0 * 10.0) * 10.0)
     );
     assert_eq!(flops("insertion", "gradient"), Some(9088.0 * 19.0 * 10.0));
     // 2 · (5·32 + 32·4) = 576.
@@ -92,7 +93,7 @@ fn report_covers_every_planner_with_exact_flops() {
     assert_eq!(two.planners.len(), 1);
     assert_eq!(
         two.planners[0].flops_per_plan,
-        2.0 * 9088.0 * (4.0 * 200.0 + 1.0) * 10.0
+        2.0 * 9088.0 * (4.0 * 200.0 + 1.0 + 4.0 * 2.0 * 10.0) * 10.0
     );
     assert!(two.planners[0].median_ms > 0.0);
     assert!(mbmpc::bench::format_table(&two).contains("an ensemble of 2 models"));
