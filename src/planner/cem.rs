@@ -244,12 +244,7 @@ impl Cem {
             if !c.is_finite() {
                 continue;
             }
-            let mut v = c;
-            if let Some((kept, vr)) = gd.refine(model, cost, x0, &mut self.seq)? {
-                if kept > 0 {
-                    v = vr;
-                }
-            }
+            let v = gd.refined_cost(model, cost, x0, &mut self.seq, c)?;
             if v < best {
                 best = v;
                 std::mem::swap(&mut self.seq, &mut self.chosen);

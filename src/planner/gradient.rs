@@ -51,8 +51,7 @@ pub struct GradientDescent {
 impl GradientDescent {
     /// The refinement another planner (`planner`, for the messages) runs on its chosen
     /// sequences: `None` with `steps` 0, else up to `steps` steps from `learning_rate`,
-    /// which must be finite and > 0. `candidates`, how many sequences it refines, must
-    /// be at least 1 (checked here for both random shooting and CEM).
+    /// which must be finite and > 0 (checked for random shooting and CEM alike).
     pub(super) fn refiner(
         planner: &str,
         bounds: &Bounds,
@@ -159,6 +158,23 @@ impl GradientDescent {
         let v = self.backprop(folded.load_with(model, true), cost, x0, us, grad);
         self.folded = folded;
         Ok(v)
+    }
+
+    /// [`Self::refine`] for a planner that has V of `us` already (`before`): V after the
+    /// refinement, or `before` when no step was kept (or V at `us` was not finite), `us`
+    /// then unchanged.
+    pub(super) fn refined_cost(
+        &mut self,
+        model: &dyn Dynamics,
+        cost: &Cost,
+        x0: &[f32],
+        us: &mut [f32],
+        before: f32,
+    ) -> Result<f32, PlanError> {
+        Ok(match self.refine(model, cost, x0, us)? {
+            Some((kept, v)) if kept > 0 => v,
+            _ => before,
+        })
     }
 
     /// Refines `us` (H × m, within the bounds), the sequence another planner chose, by up

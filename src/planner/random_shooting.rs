@@ -138,7 +138,7 @@ pub struct RandomShooting {
     safe: Vec<f32>,
     one_cost: Vec<f32>,
     /// The gradient refinement of the chosen sequence, if on (module docs).
-    refine: Option<Refine>,
+    refine: Option<GradientDescent>,
     /// How many of the cheapest candidates are refined when the refinement is on (at
     /// least 1; module docs).
     candidates: usize,
@@ -152,13 +152,6 @@ pub struct RandomShooting {
 
 /// The candidate that is the previous plan carried over, not one of the draws.
 const PREVIOUS: usize = usize::MAX;
-
-/// Gradient steps on the chosen sequence (see [`RandomShooting::with_refine`]).
-#[derive(Debug)]
-struct Refine {
-    /// Holds the number of steps and the first step size.
-    gd: GradientDescent,
-}
 
 impl RandomShooting {
     /// The planner with the chosen sequence refined by up to `steps` gradient steps of
@@ -175,8 +168,7 @@ impl RandomShooting {
             self.horizon,
             steps,
             learning_rate,
-        )?
-        .map(|gd| Refine { gd });
+        )?;
         Ok(self)
     }
 
@@ -334,14 +326,10 @@ impl Planner for RandomShooting {
             } else {
                 pop.sequence(j, &mut self.seq);
             }
-            let mut v = c;
-            if let Some(r) = self.refine.as_mut() {
-                if let Some((kept, vr)) = r.gd.refine(model_in, cost, x0, &mut self.seq)? {
-                    if kept > 0 {
-                        v = vr;
-                    }
-                }
-            }
+            let v = match self.refine.as_mut() {
+                Some(gd) => gd.refined_cost(model_in, cost, x0, &mut self.seq, c)?,
+                None => c,
+            };
             // The first candidate, or a later one that is strictly cheaper.
             if i == 0 || v < predicted_cost {
                 predicted_cost = v;
