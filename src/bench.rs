@@ -267,6 +267,7 @@ fn cem(
         refine_steps,
         refine_learning_rate: REFINE_LEARNING_RATE,
         refine_candidates,
+        sampling: planner::cem::Sampling::Clipped,
     }
 }
 

@@ -111,6 +111,7 @@ fn plan_allocates_only_its_result() {
             refine_steps: 9,
             refine_learning_rate: 2.0,
             refine_candidates: 4,
+            sampling: mbmpc::planner::cem::Sampling::Clipped,
         },
         PlannerConfig::Gradient {
             horizon: 10,

@@ -152,6 +152,7 @@ fn configs(horizon: usize) -> Vec<PlannerConfig> {
             refine_steps: 0,
             refine_learning_rate: 0.5,
             refine_candidates: 1,
+            sampling: mbmpc::planner::cem::Sampling::Clipped,
         },
         PlannerConfig::Gradient {
             horizon,

@@ -76,6 +76,7 @@ fn plans_do_not_depend_on_the_thread_count() {
             refine_steps: 0,
             refine_learning_rate: 0.5,
             refine_candidates: 1,
+            sampling: mbmpc::planner::cem::Sampling::Truncated,
         },
     ];
     for cfg in &cfgs {

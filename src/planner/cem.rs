@@ -18,6 +18,13 @@
 //! ([`GradientDescent::refine`], each step kept only if the predicted cost falls), and the
 //! one cheapest after its refinement becomes the mean: it gives the action and the next
 //! call's warm start. CEM finds the basin; the gradient goes down it.
+//!
+//! Sampling (`[planner] sampling`): by default each draw is `mean + sd · z` with z
+//! standard normal, clipped to the bounds, so a wide variance puts many draws on the
+//! bounds themselves. `"truncated"` draws as Chua et al.'s `CEMOptimizer` does instead:
+//! z from the standard normal truncated to [−2, 2], and each step and dimension's sd
+//! capped at half the distance from its mean to the nearer bound, so that every draw
+//! falls inside the bounds ([`capped_sd`]); the refit is unchanged.
 
 use rand::{RngCore, SeedableRng};
 use rand_distr::{Distribution, StandardNormal};
@@ -31,11 +38,50 @@ use super::{
 };
 use crate::cost::Cost;
 
-/// `u = mean + sd · N(0, 1)` per step and dimension (H × m each), clipped to the bounds.
+/// How CEM draws its samples around the mean (module docs).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Sampling {
+    /// `mean + sd · z`, z standard normal, clipped to the bounds (the default).
+    #[default]
+    Clipped,
+    /// Chua et al.'s: z truncated to [−2, 2] and the sd capped by [`capped_sd`].
+    Truncated,
+}
+
+/// Bound of the truncated normal's z, in standard deviations.
+const TRUNCATION: f32 = 2.0;
+
+/// The floor of the truncated sampling's sd cap, as a fraction of the bounds' width: a
+/// mean on a bound (the gradient refinement's projection can put it there) still
+/// samples away from it instead of freezing there for the rest of the call.
+const CAP_FLOOR: f32 = 0.025;
+
+/// Chua et al.'s cap on the sampling sd: for each entry of the H × m `sd`, at most half
+/// the distance from `mean` to the nearer bound (so `mean ± 2 sd` stays inside), and at
+/// least [`CAP_FLOOR`] of the bounds' width.
+pub fn capped_sd(sd: &mut [f32], mean: &[f32], bounds: &Bounds) {
+    let m = bounds.dim();
+    for (row_sd, row_mean) in sd.chunks_exact_mut(m).zip(mean.chunks_exact(m)) {
+        for (((s, mu), lo), hi) in row_sd
+            .iter_mut()
+            .zip(row_mean)
+            .zip(&bounds.lo)
+            .zip(&bounds.hi)
+        {
+            let half_room = 0.5 * (mu - lo).min(hi - mu);
+            *s = s.min(half_room.max(CAP_FLOOR * (hi - lo)));
+        }
+    }
+}
+
+/// `u = mean + sd · z` per step and dimension (H × m each), z standard normal (or
+/// truncated to ±[`TRUNCATION`]), clipped to the bounds.
 struct Gaussian<'a> {
     mean: &'a [f32],
     sd: &'a [f32],
     bounds: &'a Bounds,
+    truncated: bool,
 }
 
 impl Sampler for Gaussian<'_> {
@@ -45,7 +91,11 @@ impl Sampler for Gaussian<'_> {
         let (mean, sd) = (&self.mean[t * m..(t + 1) * m], &self.sd[t * m..(t + 1) * m]);
         for row in rows.chunks_exact_mut(m) {
             for ((u, mu), sd) in row.iter_mut().zip(mean).zip(sd) {
-                let z: f32 = StandardNormal.sample(rng);
+                let mut z: f32 = StandardNormal.sample(rng);
+                // Rejection: 95.4 % of draws are kept at once.
+                while self.truncated && z.abs() > TRUNCATION {
+                    z = StandardNormal.sample(rng);
+                }
                 *u = mu + sd * z;
             }
         }
@@ -109,6 +159,7 @@ pub struct Cem {
     /// A sequence being refined, and the cheapest refined so far (H × m each).
     seq: Vec<f32>,
     chosen: Vec<f32>,
+    sampling: Sampling,
 }
 
 impl Cem {
@@ -162,6 +213,7 @@ impl Cem {
             ranked: Vec::with_capacity(p.elites),
             seq: vec![0.0; h * m],
             chosen: vec![0.0; h * m],
+            sampling: Sampling::Clipped,
             bounds,
         };
         cem.reset();
@@ -185,6 +237,12 @@ impl Cem {
     pub fn with_refine_candidates(mut self, n: usize) -> Result<Cem, PlanError> {
         self.candidates = GradientDescent::check_candidates("cem", n)?;
         Ok(self)
+    }
+
+    /// The planner drawing its samples by `sampling` (module docs).
+    pub fn with_sampling(mut self, sampling: Sampling) -> Cem {
+        self.sampling = sampling;
+        self
     }
 
     /// The mean sequence (H × m): after a plan, the solution it took its action from.
@@ -286,15 +344,20 @@ impl Planner for Cem {
         // How many of `elite_seqs` hold this call's last refit's elites.
         let mut n_last = 0;
         for _ in 0..self.iterations {
-            // Sample: u = mean + sqrt(var) · N(0, 1), clipped to the bounds; roll out.
+            // Sample: u = mean + sqrt(var) · z, clipped to the bounds; roll out.
             for (sd, var) in self.sd.iter_mut().zip(&self.var) {
                 *sd = var.sqrt();
+            }
+            let truncated = self.sampling == Sampling::Truncated;
+            if truncated {
+                capped_sd(&mut self.sd, &self.mean, &self.bounds);
             }
             let seed = self.rng.next_u64();
             let sampler = Gaussian {
                 mean: &self.mean,
                 sd: &self.sd,
                 bounds: &self.bounds,
+                truncated,
             };
             let pop = &mut self.population;
             pop.sample_and_evaluate(model, cost, x0, seed, &sampler);
@@ -384,5 +447,68 @@ impl Planner for Cem {
 
     fn kind(&self) -> &'static str {
         "cem"
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn bounds() -> Bounds {
+        Bounds::new(&[-6.0, -1.0], &[6.0, 1.0]).unwrap()
+    }
+
+    #[test]
+    fn capped_sd_keeps_two_sd_inside_the_bounds() {
+        let b = bounds();
+        // Two steps: the mean in the middle, then near the upper bounds and on them.
+        let mean = [0.0, 0.0, 5.0, 1.0];
+        let mut sd = [6.0, 1.0, 6.0, 1.0];
+        capped_sd(&mut sd, &mean, &b);
+        // Half the room to the nearer bound: 3 and 0.5 in the middle, 0.5 at 5 of 6.
+        assert_eq!(sd[..3], [3.0, 0.5, 0.5]);
+        // On the bound: the floor, 2.5 % of the width 2.
+        assert!((sd[3] - 0.05).abs() < 1e-6, "{}", sd[3]);
+        // A narrower sd is left as it is.
+        let mut narrow = [0.1, 0.1, 0.1, 0.01];
+        capped_sd(&mut narrow, &mean, &b);
+        assert_eq!(narrow, [0.1, 0.1, 0.1, 0.01]);
+    }
+
+    #[test]
+    fn truncated_draws_stay_within_two_sd_and_off_the_bounds() {
+        let b = bounds();
+        let mean = [4.0, 0.5];
+        let (mut sd, wide) = ([6.0f32, 1.0], [6.0f32, 1.0]);
+        capped_sd(&mut sd, &mean, &b);
+        let rows = 4000;
+        let draw = |sd: &[f32], truncated: bool| {
+            let g = Gaussian {
+                mean: &mean,
+                sd,
+                bounds: &b,
+                truncated,
+            };
+            let mut us = vec![0.0f32; rows * 2];
+            g.fill(&mut Lanes::new(7), 0, &[], &mut us);
+            us
+        };
+        let us = draw(&sd, true);
+        for row in us.chunks_exact(2) {
+            for ((u, mu), s) in row.iter().zip(&mean).zip(&sd) {
+                assert!(
+                    (u - mu).abs() <= TRUNCATION * s + 1e-5,
+                    "{u} from {mu} sd {s}"
+                );
+            }
+            assert!(row[0] < 6.0 && row[1] < 1.0, "{row:?} on a bound");
+        }
+        // The spread is still there: the draws reach past one sd on both sides.
+        assert!(us.chunks_exact(2).any(|r| r[0] < mean[0] - sd[0]));
+        assert!(us.chunks_exact(2).any(|r| r[0] > mean[0] + sd[0]));
+        // The default sampling, with the same wide sd, piles draws on the bounds.
+        let clipped = draw(&wide, false);
+        let on_bound = clipped.chunks_exact(2).filter(|r| r[0] == 6.0).count();
+        assert!(on_bound > rows / 5, "{on_bound} of {rows} on the bound");
     }
 }

@@ -210,6 +210,12 @@ pub enum PlannerConfig {
         /// after its refinement becomes the mean. Default 1: the mean only.
         #[serde(default = "default_candidates")]
         refine_candidates: usize,
+        /// How the samples are drawn: `"clipped"` (the default: a normal around the
+        /// mean, clipped to the bounds) or `"truncated"` (Chua et al.'s: the normal
+        /// truncated to ±2 sd, the sd capped at half the room to the nearer bound; see
+        /// `planner/cem.rs`).
+        #[serde(default)]
+        sampling: cem::Sampling,
     },
     /// Gradient descent through the rollout, Algorithm 2.
     Gradient {
@@ -421,6 +427,7 @@ pub fn build(
             refine_steps,
             refine_learning_rate,
             refine_candidates,
+            sampling,
         } => Box::new(
             Cem::new(
                 bounds,
@@ -437,7 +444,8 @@ pub fn build(
                 *threads,
             )?
             .with_refine(*refine_steps, *refine_learning_rate)?
-            .with_refine_candidates(*refine_candidates)?,
+            .with_refine_candidates(*refine_candidates)?
+            .with_sampling(*sampling),
         ),
         PlannerConfig::Gradient {
             horizon,
