@@ -59,7 +59,7 @@ const CAP_FLOOR: f32 = 0.025;
 
 /// Chua et al.'s cap on the sampling sd: for each entry of the H × m `sd`, at most half
 /// the distance from `mean` to the nearer bound (so `mean ± 2 sd` stays inside), and at
-/// least [`CAP_FLOOR`] of the bounds' width.
+/// least 2.5 % of the bounds' width (`CAP_FLOOR`).
 pub fn capped_sd(sd: &mut [f32], mean: &[f32], bounds: &Bounds) {
     let m = bounds.dim();
     for (row_sd, row_mean) in sd.chunks_exact_mut(m).zip(mean.chunks_exact(m)) {
