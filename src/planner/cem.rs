@@ -343,12 +343,12 @@ impl Planner for Cem {
         let mut best: Option<(f32, usize)> = None;
         // How many of `elite_seqs` hold this call's last refit's elites.
         let mut n_last = 0;
+        let truncated = self.sampling == Sampling::Truncated;
         for _ in 0..self.iterations {
             // Sample: u = mean + sqrt(var) · z, clipped to the bounds; roll out.
             for (sd, var) in self.sd.iter_mut().zip(&self.var) {
                 *sd = var.sqrt();
             }
-            let truncated = self.sampling == Sampling::Truncated;
             if truncated {
                 capped_sd(&mut self.sd, &self.mean, &self.bounds);
             }
