@@ -565,6 +565,12 @@ impl Config {
                 "must be finite and at least 0".into(),
             ));
         }
+        if !(1..=10).contains(&self.model.failed_episode_copies) {
+            return Err((
+                "model.failed_episode_copies".into(),
+                "must be between 1 and 10".into(),
+            ));
+        }
         if self.initial.policy == PolicyKind::Mpc {
             return Err((
                 "initial.policy".into(),

@@ -244,6 +244,46 @@ pub fn episode_window(rows: &[Row], iterations: usize, per_iteration: usize) -> 
         .collect()
 }
 
+/// Appends the rows of every failed MPC episode (iteration ≥ 1) `copies` − 1 more times,
+/// in their order, after all the rows (`[model] failed_episode_copies`): in training they
+/// then count `copies` times. `failed` is given an episode's rows in order and says
+/// whether it failed; the initial data (iteration 0) is never repeated. Returns the number
+/// of failed episodes and the rows added.
+pub fn repeat_failed_episodes(
+    rows: &mut Vec<Row>,
+    copies: usize,
+    failed: impl Fn(&[Row]) -> bool,
+) -> (usize, usize) {
+    if copies <= 1 {
+        return (0, 0);
+    }
+    // Each MPC episode's rows, in order (an episode's rows are not always contiguous in
+    // the file, so they are gathered by key).
+    let mut episodes: std::collections::BTreeMap<(i32, i32), Vec<Row>> = Default::default();
+    for r in rows.iter().filter(|r| r.iteration >= 1) {
+        episodes
+            .entry((r.iteration, r.episode))
+            .or_default()
+            .push(r.clone());
+    }
+    let failed: std::collections::BTreeSet<(i32, i32)> = episodes
+        .iter_mut()
+        .filter_map(|(key, ep)| {
+            ep.sort_by_key(|r| r.step);
+            failed(ep).then_some(*key)
+        })
+        .collect();
+    let extra: Vec<Row> = rows
+        .iter()
+        .filter(|r| failed.contains(&(r.iteration, r.episode)))
+        .cloned()
+        .collect();
+    for _ in 1..copies {
+        rows.extend(extra.iter().cloned());
+    }
+    (failed.len(), extra.len() * (copies - 1))
+}
+
 /// Rows as the model's training set (f32). Rows with non-finite values are skipped.
 pub fn to_transitions(rows: &[Row], state_dim: usize, action_dim: usize) -> Transitions {
     let mut t = Transitions::new(state_dim, action_dim);
@@ -308,6 +348,40 @@ mod tests {
             .collect();
         v.dedup();
         v
+    }
+
+    #[test]
+    fn failed_episodes_are_repeated_and_the_initial_data_is_not() {
+        let row = |iteration, episode, step, x| Row {
+            iteration,
+            episode,
+            step,
+            x: vec![x],
+            u: vec![0.0],
+            x_next: vec![x],
+        };
+        // Initial data (iteration 0, one episode); iteration 1: episode 0 fails (its last
+        // state is 9), episode 1 succeeds (its last state is 0). Episode 0's rows are
+        // interleaved with episode 1's, with its last step first.
+        let mut rows = vec![
+            row(0, 0, 0, 9.0),
+            row(1, 0, 1, 9.0),
+            row(1, 1, 0, 5.0),
+            row(1, 0, 0, 3.0),
+            row(1, 1, 1, 0.0),
+        ];
+        let failed = |ep: &[Row]| ep.last().is_some_and(|r| r.x_next[0] > 1.0);
+        let original = rows.clone();
+        assert_eq!(repeat_failed_episodes(&mut rows, 1, failed), (0, 0));
+        assert_eq!(rows, original);
+        assert_eq!(repeat_failed_episodes(&mut rows, 3, failed), (1, 4));
+        // Episode (1, 0)'s two rows twice more, in their order in the data.
+        let mut expected = original.clone();
+        for _ in 0..2 {
+            expected.push(original[1].clone());
+            expected.push(original[3].clone());
+        }
+        assert_eq!(rows, expected);
     }
 
     #[test]

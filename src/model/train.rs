@@ -65,6 +65,13 @@ pub struct TrainConfig {
     /// times their standard deviation: > 0 prefers plans the members agree on (random
     /// shooting and CEM; gradient descent minimises the mean). Default 0.
     pub ensemble_spread: f32,
+    /// How many times the rows of each failed MPC episode in the training window count
+    /// (`mbmpc train` appends the copies; the initial data is never repeated). The window
+    /// of the most recent iterations forgets the failures once the controller succeeds;
+    /// repeated, their rows weigh more where the controller fails (ours; on insertion-cem
+    /// 3 copies gave 2781 against 2693 successes over 36 seeds, within the seeds' spread:
+    /// docs/insertion.md, eighteenth session). Default 1 (every row once).
+    pub failed_episode_copies: usize,
 }
 
 impl Default for TrainConfig {
@@ -84,6 +91,7 @@ impl Default for TrainConfig {
             warm_start: false,
             ensemble: 1,
             ensemble_spread: 0.0,
+            failed_episode_copies: 1,
         }
     }
 }
