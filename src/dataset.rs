@@ -246,32 +246,30 @@ pub fn episode_window(rows: &[Row], iterations: usize, per_iteration: usize) -> 
 
 /// Appends the rows of every failed MPC episode (iteration ≥ 1) `copies` − 1 more times,
 /// in their order, after all the rows (`[model] failed_episode_copies`): in training they
-/// then count `copies` times. `failed` is given an episode's rows in order and says
-/// whether it failed; the initial data (iteration 0) is never repeated. Returns the number
-/// of failed episodes and the rows added.
+/// then count `copies` times. `failed` is given an episode's last row (its highest step)
+/// and its number of rows and says whether it failed; the initial data (iteration 0) is
+/// never repeated. Returns the number of failed episodes and the rows added.
 pub fn repeat_failed_episodes(
     rows: &mut Vec<Row>,
     copies: usize,
-    failed: impl Fn(&[Row]) -> bool,
+    failed: impl Fn(&Row, usize) -> bool,
 ) -> (usize, usize) {
     if copies <= 1 {
         return (0, 0);
     }
-    // Each MPC episode's rows, in order (an episode's rows are not always contiguous in
-    // the file, so they are gathered by key).
-    let mut episodes: std::collections::BTreeMap<(i32, i32), Vec<Row>> = Default::default();
-    for r in rows.iter().filter(|r| r.iteration >= 1) {
-        episodes
-            .entry((r.iteration, r.episode))
-            .or_default()
-            .push(r.clone());
+    // Per MPC episode: its highest step's row (the later one on a tie) and its row count.
+    // An episode's rows are not always contiguous in the file, so they are keyed.
+    let mut last: std::collections::BTreeMap<(i32, i32), (usize, usize)> = Default::default();
+    for (j, r) in rows.iter().enumerate().filter(|(_, r)| r.iteration >= 1) {
+        let e = last.entry((r.iteration, r.episode)).or_insert((j, 0));
+        if r.step >= rows[e.0].step {
+            e.0 = j;
+        }
+        e.1 += 1;
     }
-    let failed: std::collections::BTreeSet<(i32, i32)> = episodes
-        .iter_mut()
-        .filter_map(|(key, ep)| {
-            ep.sort_by_key(|r| r.step);
-            failed(ep).then_some(*key)
-        })
+    let failed: std::collections::BTreeSet<(i32, i32)> = last
+        .into_iter()
+        .filter_map(|(key, (j, n))| failed(&rows[j], n).then_some(key))
         .collect();
     let extra: Vec<Row> = rows
         .iter()
@@ -370,7 +368,7 @@ mod tests {
             row(1, 0, 0, 3.0),
             row(1, 1, 1, 0.0),
         ];
-        let failed = |ep: &[Row]| ep.last().is_some_and(|r| r.x_next[0] > 1.0);
+        let failed = |last: &Row, _rows: usize| last.x_next[0] > 1.0;
         let original = rows.clone();
         assert_eq!(repeat_failed_episodes(&mut rows, 1, failed), (0, 0));
         assert_eq!(rows, original);

@@ -57,12 +57,11 @@ pub fn train_to_file(
         rows = dataset::episode_window(&rows, w, config.experiment.episodes);
         train_cfg.window_iterations = None;
     }
-    let (failed, added) =
-        dataset::repeat_failed_episodes(&mut rows, config.model.failed_episode_copies, |ep| {
-            let completed = ep.len() >= config.task.steps;
-            ep.last()
-                .is_some_and(|last| !config.task.success(&last.x_next, completed))
-        });
+    let (failed, added) = dataset::repeat_failed_episodes(
+        &mut rows,
+        config.model.failed_episode_copies,
+        |last, n| !config.task.success(&last.x_next, n >= config.task.steps),
+    );
     if added > 0 {
         eprintln!(
             "train: the {added} added rows are {failed} failed episodes' {} more times",
