@@ -719,4 +719,25 @@ mod tests {
             }
         }
     }
+
+    #[test]
+    fn every_shipped_config_loads() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
+        let mut copies = std::collections::BTreeMap::new();
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let path = entry.unwrap().path();
+            if path.extension().and_then(|e| e.to_str()) != Some("toml") {
+                continue;
+            }
+            let loaded = load(&path, &[]).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+            let name = path.file_stem().unwrap().to_string_lossy().into_owned();
+            copies.insert(name, loaded.config.model.failed_episode_copies);
+        }
+        assert_eq!(copies.len(), 10, "{copies:?}");
+        // Only obstacle-cem counts its failed episodes more than once (docs/insertion.md).
+        for (name, n) in &copies {
+            let expected = if name == "obstacle-cem" { 3 } else { 1 };
+            assert_eq!(*n, expected, "{name}");
+        }
+    }
 }
