@@ -277,7 +277,7 @@ pub fn repeat_failed_episodes(
         .cloned()
         .collect();
     for _ in 1..copies {
-        rows.extend(extra.iter().cloned());
+        rows.extend_from_slice(&extra);
     }
     (failed.len(), extra.len() * (copies - 1))
 }

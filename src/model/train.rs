@@ -68,9 +68,10 @@ pub struct TrainConfig {
     /// How many times the rows of each failed MPC episode in the training window count
     /// (`mbmpc train` appends the copies; the initial data is never repeated). The window
     /// of the most recent iterations forgets the failures once the controller succeeds;
-    /// repeated, their rows weigh more where the controller fails (ours; on insertion-cem
-    /// 3 copies gave 2781 against 2693 successes over 36 seeds, within the seeds' spread:
-    /// docs/insertion.md, eighteenth session). Default 1 (every row once).
+    /// repeated, their rows weigh more where the controller fails (ours; 3 in obstacle-cem:
+    /// 2669 against 2536 successes over 36 seeds; on insertion-cem within the seeds'
+    /// spread: docs/insertion.md, eighteenth and nineteenth sessions). Default 1 (every
+    /// row once).
     pub failed_episode_copies: usize,
 }
 
