@@ -734,9 +734,14 @@ mod tests {
             copies.insert(name, loaded.config.model.failed_episode_copies);
         }
         assert_eq!(copies.len(), 10, "{copies:?}");
-        // Only obstacle-cem counts its failed episodes more than once (docs/insertion.md).
+        // Only the two CEM insertion configs count their failed episodes more than once
+        // (docs/insertion.md).
         for (name, n) in &copies {
-            let expected = if name == "obstacle-cem" { 3 } else { 1 };
+            let expected = match name.as_str() {
+                "insertion-cem" => 5,
+                "obstacle-cem" => 3,
+                _ => 1,
+            };
             assert_eq!(*n, expected, "{name}");
         }
     }

@@ -69,9 +69,9 @@ pub struct TrainConfig {
     /// (`mbmpc train` appends the copies; the initial data is never repeated). The window
     /// of the most recent iterations forgets the failures once the controller succeeds;
     /// repeated, their rows weigh more where the controller fails (ours; 3 in obstacle-cem:
-    /// 2669 against 2536 successes over 36 seeds; on insertion-cem within the seeds'
-    /// spread: docs/insertion.md, eighteenth and nineteenth sessions). Default 1 (every
-    /// row once).
+    /// 2669 against 2536 successes over 36 seeds; 5 in insertion-cem: 2778 against 2693,
+    /// the thesis' marks with 18 seeds against 13: docs/insertion.md, nineteenth and
+    /// twentieth sessions). Default 1 (every row once).
     pub failed_episode_copies: usize,
 }
 
