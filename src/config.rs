@@ -734,11 +734,11 @@ mod tests {
             copies.insert(name, loaded.config.model.failed_episode_copies);
         }
         assert_eq!(copies.len(), 10, "{copies:?}");
-        // Only the two CEM insertion configs count their failed episodes more than once
-        // (docs/insertion.md).
+        // Only insertion-cem, insertion-shooting and obstacle-cem count their failed
+        // episodes more than once (docs/insertion.md).
         for (name, n) in &copies {
             let expected = match name.as_str() {
-                "insertion-cem" => 5,
+                "insertion-cem" | "insertion-shooting" => 5,
                 "obstacle-cem" => 3,
                 _ => 1,
             };
