@@ -68,10 +68,9 @@ pub struct TrainConfig {
     /// How many times the rows of each failed MPC episode in the training window count
     /// (`mbmpc train` appends the copies; the initial data is never repeated). The window
     /// of the most recent iterations forgets the failures once the controller succeeds;
-    /// repeated, their rows weigh more where the controller fails (ours; 3 in obstacle-cem,
-    /// 5 in insertion-cem and insertion-shooting: their configs and docs/insertion.md have
-    /// the measurements).
-    /// Default 1 (every row once).
+    /// repeated, their rows weigh more where the controller fails (ours; each config sets
+    /// its own and gives its measurements, docs/insertion.md the rest). Default 1 (every
+    /// row once).
     pub failed_episode_copies: usize,
 }
 
