@@ -185,6 +185,14 @@ impl TaskConfig {
         }
     }
 
+    /// Whether a recorded episode succeeded, from its last transition's next state and its
+    /// number of rows: it ran its course when it has `steps` rows and its final state is
+    /// not past a termination limit (the logger's test, without the sim's status, which a
+    /// dataset does not keep).
+    pub fn recorded_success(&self, x_final: &[f64], rows: usize) -> bool {
+        self.success(x_final, rows >= self.steps && !self.terminated(x_final))
+    }
+
     /// For a `points_near` task, the distance that decides success: the largest of the
     /// tracked points' distances to their targets in state `x`, m (NaN if a coordinate is
     /// missing or not finite). None for other success tests.
@@ -297,5 +305,26 @@ mod tests {
         );
         t.success = Success::Survive;
         assert_eq!(t.point_distance(&x), None);
+    }
+
+    #[test]
+    fn recorded_success() {
+        let mut t = task();
+        // Survive: every step recorded and the last state within the limits.
+        assert!(t.recorded_success(&[0.0, 0.1], 10));
+        assert!(!t.recorded_success(&[0.0, 0.1], 9), "cut short");
+        assert!(
+            !t.recorded_success(&[0.0, 0.3], 10),
+            "past a limit at the last step"
+        );
+        // Points near: the final state decides, whatever the number of rows.
+        t.success = Success::PointsNear {
+            indices: vec![0],
+            target: vec![0.0],
+            radius: 0.01,
+        };
+        assert!(t.recorded_success(&[0.005, 0.0], 10));
+        assert!(t.recorded_success(&[0.005, 0.0], 3));
+        assert!(!t.recorded_success(&[0.02, 0.0], 10));
     }
 }

@@ -60,7 +60,7 @@ pub fn train_to_file(
     let (failed, added) = dataset::repeat_failed_episodes(
         &mut rows,
         config.model.failed_episode_copies,
-        |last, n| !config.task.success(&last.x_next, n >= config.task.steps),
+        |last, n| !config.task.recorded_success(&last.x_next, n),
     );
     if added > 0 {
         eprintln!(
