@@ -734,8 +734,7 @@ mod tests {
             copies.insert(name, loaded.config.model.failed_episode_copies);
         }
         assert_eq!(copies.len(), 10, "{copies:?}");
-        // Only insertion-cem, insertion-shooting and obstacle-cem count their failed
-        // episodes more than once (docs/insertion.md).
+        // Each config's comment and docs/insertion.md give the measurements behind its value.
         for (name, n) in &copies {
             let expected = match name.as_str() {
                 "insertion-cem" | "insertion-shooting" => 5,
