@@ -141,6 +141,13 @@ pub struct ExperimentConfig {
     /// experiment.refit=iteration` gives the thesis' schedule on any config).
     #[serde(default)]
     pub keep_after_failure: Option<usize>,
+    /// With `refit = "failure"`: a model whose episode failed also stays in use if it
+    /// succeeded in at least `successes` of its last `of` episodes (the failed one
+    /// included; a model used in fewer than `of` episodes has no record yet), so a
+    /// model proven over many episodes is not replaced at its second failure within
+    /// `experiment.episodes`. Absent: no such rule.
+    #[serde(default)]
+    pub keep_record: Option<KeepRecord>,
     /// Exploration when the plant is stuck (`[experiment.stall]`); off when absent.
     #[serde(default)]
     pub stall: Option<StallExplore>,
@@ -148,6 +155,16 @@ pub struct ExperimentConfig {
 
 fn default_explore_range() -> f64 {
     0.5
+}
+
+/// `[experiment] keep_record`: the long record that keeps a model after a failure.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct KeepRecord {
+    /// Successes needed, at least 1 and at most `of`.
+    pub successes: usize,
+    /// Episodes looked back, at least 1.
+    pub of: usize,
 }
 
 /// Stall exploration, a choice of ours beyond the thesis' epsilon-greedy: at an MPC step
@@ -525,6 +542,23 @@ impl Config {
                 ));
             }
         }
+        if let (Some(r), Refit::Failure) = (self.experiment.keep_record, self.experiment.refit) {
+            if r.of == 0 {
+                return Err((
+                    "experiment.keep_record.of".into(),
+                    "must be at least 1".into(),
+                ));
+            }
+            if r.successes == 0 || r.successes > r.of {
+                return Err((
+                    "experiment.keep_record.successes".into(),
+                    format!(
+                        "must be in 1..={} (of the last keep_record.of episodes)",
+                        r.of
+                    ),
+                ));
+            }
+        }
         if let Some(st) = &self.experiment.stall {
             let key = |k: &str| format!("experiment.stall.{k}");
             if !(0.0..=1.0).contains(&st.epsilon) {
@@ -718,6 +752,37 @@ mod tests {
                 assert_eq!(invalid_key(&cfg, &[&r, set]), None, "{r} {set}");
             }
         }
+    }
+
+    #[test]
+    fn keep_record_needs_successes_within_its_episodes() {
+        let cfg = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/cartpole-cem.toml");
+        let on_failure = "experiment.refit=failure";
+        let ok = "experiment.keep_record={successes=8, of=10}";
+        assert_eq!(invalid_key(&cfg, &[on_failure, ok]), None);
+        let loaded = load(&cfg, &[on_failure.to_string(), ok.to_string()]).unwrap();
+        assert_eq!(
+            loaded.config.experiment.keep_record,
+            Some(KeepRecord {
+                successes: 8,
+                of: 10
+            })
+        );
+        for (bad, key) in [
+            ("{successes=0, of=10}", "experiment.keep_record.successes"),
+            ("{successes=11, of=10}", "experiment.keep_record.successes"),
+            ("{successes=0, of=0}", "experiment.keep_record.of"),
+        ] {
+            let set = format!("experiment.keep_record={bad}");
+            assert_eq!(
+                invalid_key(&cfg, &[on_failure, &set]).as_deref(),
+                Some(key),
+                "{set}"
+            );
+        }
+        // A misspelt field is refused, not ignored.
+        let set = "experiment.keep_record={successes=8, off=10}";
+        assert!(load(&cfg, &[on_failure.to_string(), set.to_string()]).is_err());
     }
 
     #[test]

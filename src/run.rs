@@ -24,7 +24,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, bail, Context, Result};
 
-use crate::config::{self, Config, PolicyKind, Refit};
+use crate::config::{self, Config, KeepRecord, PolicyKind, Refit};
 use crate::dataset;
 use crate::lcm::transport::{Inbox, Lcm, RawMessage};
 use crate::lcm::LcmMessage;
@@ -1179,7 +1179,8 @@ fn run_loop(
     // starts without a model, so it trains first, unless it resumes where the run would
     // have kept the model in use (the rule replayed over the episodes kept): then it
     // takes that model up again, the newest left by prepare_resume.
-    let mut rule = FailureRule::new(cfg.experiment.keep_after_failure, cfg.experiment.episodes);
+    let mut rule = FailureRule::new(cfg.experiment.keep_after_failure, cfg.experiment.episodes)
+        .with_record(cfg.experiment.keep_record);
     rule.replay(&point.mpc_successes);
     if on_failure && point.last_iteration > 0 && !rule.refit {
         let (model, _) = crate::play::newest_model(&s.dir)?;
@@ -1278,11 +1279,13 @@ fn run_loop(
 /// When `refit = "failure"` refits: at the start, and after an MPC episode that failed,
 /// unless the model in use succeeded in at least `keep` of its last `span` episodes
 /// (`experiment.keep_after_failure` of `experiment.episodes`; without `keep`, after
-/// every failure).
+/// every failure), or has a record of at least `record.successes` in its last
+/// `record.of` episodes (`experiment.keep_record`).
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct FailureRule {
     keep: Option<usize>,
     span: usize,
+    record: Option<KeepRecord>,
     /// The outcomes of the model in use, oldest first.
     under: Vec<bool>,
     /// Whether the next episode needs a refit.
@@ -1295,9 +1298,24 @@ impl FailureRule {
         FailureRule {
             keep,
             span: span.max(1),
+            record: None,
             under: Vec::new(),
             refit: true,
         }
+    }
+
+    /// The same rule, with `experiment.keep_record`'s long record as a second reason to
+    /// keep a model.
+    pub fn with_record(mut self, record: Option<KeepRecord>) -> FailureRule {
+        self.record = record;
+        self
+    }
+
+    /// The successes of the model in use in its last `n` episodes (all of them when it
+    /// has had fewer).
+    fn successes_in_last(&self, n: usize) -> usize {
+        let tail = &self.under[self.under.len().saturating_sub(n)..];
+        tail.iter().filter(|&&s| s).count()
     }
 
     /// A new model is in use.
@@ -1309,10 +1327,14 @@ impl FailureRule {
     /// An MPC episode under the model in use ended.
     pub fn episode(&mut self, success: bool) {
         self.under.push(success);
-        let tail = &self.under[self.under.len().saturating_sub(self.span)..];
+        // The short rule counts whatever episodes the model has had; the record needs
+        // `of` of them.
         let kept = self
             .keep
-            .is_some_and(|k| tail.iter().filter(|&&s| s).count() >= k);
+            .is_some_and(|k| self.successes_in_last(self.span) >= k)
+            || self.record.is_some_and(|r| {
+                self.under.len() >= r.of && self.successes_in_last(r.of) >= r.successes
+            });
         self.refit = !success && !kept;
     }
 
@@ -1571,10 +1593,14 @@ pub fn open_append(path: &Path) -> std::io::Result<File> {
 #[cfg(test)]
 mod tests {
     use super::FailureRule;
+    use crate::config::KeepRecord;
 
     /// The refits the rule asks for before each of `outcomes`' episodes.
     fn refits(keep: Option<usize>, outcomes: &[bool]) -> Vec<bool> {
-        let mut rule = FailureRule::new(keep, 5);
+        refits_with(FailureRule::new(keep, 5), outcomes)
+    }
+
+    fn refits_with(mut rule: FailureRule, outcomes: &[bool]) -> Vec<bool> {
         outcomes
             .iter()
             .map(|&s| {
@@ -1620,21 +1646,64 @@ mod tests {
     }
 
     #[test]
+    fn a_long_record_keeps_a_model_through_a_second_failure() {
+        let (s, f) = (true, false);
+        let record = Some(KeepRecord {
+            successes: 8,
+            of: 10,
+        });
+        let rule = || FailureRule::new(Some(4), 5).with_record(record);
+        // Eight successes, then failure, success, failure: 3 of the last 5 (the short
+        // rule would refit) but 8 of the last 10: kept. A third failure makes it 7 of
+        // 10 and 2 of 5: refit.
+        let mut outcomes = vec![s; 8];
+        outcomes.extend([f, s, f, s, f, s]);
+        let r = refits_with(rule(), &outcomes);
+        assert_eq!(&r[8..], [false, false, false, false, false, true]);
+        // Without the record: refit at the second failure, and the new model refits at
+        // its first.
+        let without = refits(Some(4), &outcomes);
+        assert_eq!(&without[8..], [false, false, false, true, false, true]);
+        // A model used in fewer than 10 episodes has no record: the short rule alone.
+        let short = [s, s, s, s, s, s, f, f, s];
+        assert_eq!(refits_with(rule(), &short), refits(Some(4), &short));
+        // The record counts the model's own episodes only: after a refit it starts anew.
+        let mut again = vec![s; 10];
+        again.extend([f, f, f, f]);
+        let r = refits_with(rule(), &again);
+        // 8 of 10 after two failures: kept; the third (7 of 10): refit; the new model's
+        // failure (0 of 1): refit.
+        assert_eq!(&r[10..], [false, false, false, true]);
+    }
+
+    #[test]
     fn replay_gives_the_rule_of_the_uninterrupted_run() {
         let (s, f) = (true, false);
         let outcomes = [f, s, s, s, s, f, s, f, f, s, s, f];
-        for keep in [None, Some(2), Some(4)] {
+        let record = Some(KeepRecord {
+            successes: 3,
+            of: 4,
+        });
+        for (keep, record) in [
+            (None, None),
+            (Some(2), None),
+            (Some(4), None),
+            (Some(4), record),
+        ] {
             for cut in 0..=outcomes.len() {
-                let mut live = FailureRule::new(keep, 5);
+                let mut live = FailureRule::new(keep, 5).with_record(record);
                 for &o in &outcomes[..cut] {
                     if live.refit {
                         live.trained();
                     }
                     live.episode(o);
                 }
-                let mut replayed = FailureRule::new(keep, 5);
+                let mut replayed = FailureRule::new(keep, 5).with_record(record);
                 replayed.replay(&outcomes[..cut]);
-                assert_eq!(replayed, live, "keep {keep:?}, after {cut} episodes");
+                assert_eq!(
+                    replayed, live,
+                    "keep {keep:?}, record {record:?}, after {cut} episodes"
+                );
             }
         }
     }
