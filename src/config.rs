@@ -151,6 +151,15 @@ pub struct ExperimentConfig {
     /// Exploration when the plant is stuck (`[experiment.stall]`); off when absent.
     #[serde(default)]
     pub stall: Option<StallExplore>,
+    /// Gain scales g of the PD prior, a choice of ours beyond the thesis: at every MPC
+    /// step, for each g, the initial policy's PD action without its noise, g · (Kp (q_r −
+    /// q) − Kd q̇) (`[task.pd]`), clamped to the bounds and held over the horizon, is
+    /// scored through the model beside the planner's own sequences. CEM starts from the
+    /// cheapest of them when it is cheaper than its warm start, and acts on it when it is
+    /// still cheaper than CEM's result; random shooting ranks them with its draws. The
+    /// gradient planner does not take them. Default empty: off.
+    #[serde(default)]
+    pub pd_candidates: Vec<f64>,
 }
 
 fn default_explore_range() -> f64 {
@@ -559,6 +568,26 @@ impl Config {
                 ));
             }
         }
+        if !self.experiment.pd_candidates.is_empty() {
+            let key = "experiment.pd_candidates".to_string();
+            if self.task.pd.is_none() {
+                return Err((key, "needs a [task.pd] table (the PD it scales)".into()));
+            }
+            if matches!(self.planner, PlannerConfig::Gradient { .. }) {
+                return Err((
+                    key,
+                    "the gradient planner takes no candidates (random_shooting or cem)".into(),
+                ));
+            }
+            if let Some(g) = self
+                .experiment
+                .pd_candidates
+                .iter()
+                .find(|g| !(g.is_finite() && **g > 0.0))
+            {
+                return Err((key, format!("{g}: every gain scale must be finite and > 0")));
+            }
+        }
         if let Some(st) = &self.experiment.stall {
             let key = |k: &str| format!("experiment.stall.{k}");
             if !(0.0..=1.0).contains(&st.epsilon) {
@@ -786,6 +815,34 @@ mod tests {
     }
 
     #[test]
+    fn pd_candidates_need_a_pd_and_a_planner_that_scores_them() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
+        let ok = "experiment.pd_candidates=[0.5, 1.0, 2.0]";
+        let cem = dir.join("insertion-cem.toml");
+        assert_eq!(invalid_key(&cem, &[ok]), None);
+        let loaded = load(&cem, &[ok.to_string()]).unwrap();
+        assert_eq!(loaded.config.experiment.pd_candidates, [0.5, 1.0, 2.0]);
+        assert_eq!(
+            invalid_key(&dir.join("insertion-shooting.toml"), &[ok]),
+            None
+        );
+        let key = Some("experiment.pd_candidates");
+        // Cart-pole has no [task.pd]; gradient descent scores no candidates.
+        assert_eq!(
+            invalid_key(&dir.join("cartpole-cem.toml"), &[ok]).as_deref(),
+            key
+        );
+        assert_eq!(
+            invalid_key(&dir.join("insertion-gradient.toml"), &[ok]).as_deref(),
+            key
+        );
+        for bad in ["[0.0]", "[1.0, -2.0]", "[nan]"] {
+            let set = format!("experiment.pd_candidates={bad}");
+            assert_eq!(invalid_key(&cem, &[&set]).as_deref(), key, "{set}");
+        }
+    }
+
+    #[test]
     fn every_shipped_config_loads() {
         let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
         let mut copies = std::collections::BTreeMap::new();
@@ -796,6 +853,9 @@ mod tests {
             }
             let loaded = load(&path, &[]).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
             let name = path.file_stem().unwrap().to_string_lossy().into_owned();
+            let pd = &loaded.config.experiment.pd_candidates;
+            // An option, off in every config (docs/insertion.md, twenty-fourth session).
+            assert!(pd.is_empty(), "{name}: experiment.pd_candidates {pd:?}");
             copies.insert(name, loaded.config.model.failed_episode_copies);
         }
         assert_eq!(copies.len(), 10, "{copies:?}");

@@ -37,6 +37,8 @@ pub struct Controller {
     stall_watch: Vec<usize>,
     /// The watched point at each MPC step of this episode, flat.
     stall_history: Vec<f64>,
+    /// `[experiment] pd_candidates`' sequences of the current step, n × H × m.
+    candidates: Vec<f32>,
 }
 
 /// The `POLICY_*` codes of robot_command_t.
@@ -67,6 +69,7 @@ impl Controller {
             pd_noise: Vec::new(),
             stall_watch,
             stall_history: Vec::with_capacity(stall_capacity),
+            candidates: Vec::new(),
         })
     }
 
@@ -213,6 +216,28 @@ impl Controller {
         }
     }
 
+    /// `[experiment] pd_candidates`: for each gain scale g, the PD's action at `x`
+    /// without its noise, g · (Kp (q_r − q) − Kd q̇), clamped to the bounds and held over
+    /// the planner's horizon; none without `[task.pd]`.
+    fn pd_candidates(&mut self, x: &[f64]) {
+        self.candidates.clear();
+        let Some(pd) = self.config.task.pd.as_ref() else {
+            return;
+        };
+        let t = &self.config.task;
+        let nj = self.config.plant.joints.len();
+        let h = self.planner.horizon();
+        for &g in &self.config.experiment.pd_candidates {
+            for _ in 0..h {
+                for j in 0..t.action_low.len() {
+                    let u = g * (pd.kp * (pd.target[j] - x[j]) - pd.kd * x[nj + j]);
+                    self.candidates
+                        .push(u.clamp(t.action_low[j], t.action_high[j]) as f32);
+                }
+            }
+        }
+    }
+
     fn mpc(&mut self, x: &[f64]) -> Action {
         let m = self.config.action_dim();
         let (eps, scale) = self.stall_exploration(x).unwrap_or((
@@ -225,6 +250,10 @@ impl Controller {
                 policy: POLICY_EXPLORE,
                 predicted_cost: 0.0,
             };
+        }
+        if !self.config.experiment.pd_candidates.is_empty() {
+            self.pd_candidates(x);
+            self.planner.set_candidates(&self.candidates);
         }
         let Some(model) = self.model.as_ref() else {
             return Action {
@@ -253,5 +282,45 @@ impl Controller {
                 predicted_cost: 0.0,
             },
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn pd_candidates_are_the_noiseless_pd_scaled_clamped_and_held() {
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+        let sets = vec!["experiment.pd_candidates=[0.5, 4.0]".to_string()];
+        let cfg = crate::config::load(&root.join("configs/insertion-cem.toml"), &sets)
+            .expect("config")
+            .config;
+        let pd = cfg.task.pd.clone().expect("pd");
+        let (nj, m) = (cfg.plant.joints.len(), cfg.action_dim());
+        // Each joint 0.1 rad short of its target, moving at 0.2 rad/s.
+        let mut x = vec![0.0; cfg.state_dim()];
+        for j in 0..nj {
+            x[j] = pd.target[j] - 0.1;
+            x[nj + j] = 0.2;
+        }
+        let mut c = Controller::new(&cfg).expect("controller");
+        c.begin_episode(PolicyKind::Mpc, 1);
+        c.pd_candidates(&x);
+        let h = c.planner.horizon();
+        assert_eq!(c.candidates.len(), 2 * h * m);
+        for (i, g) in [0.5, 4.0].into_iter().enumerate() {
+            let seq = &c.candidates[i * h * m..(i + 1) * h * m];
+            for row in seq.chunks_exact(m) {
+                for (j, &v) in row.iter().enumerate() {
+                    let u = (g * (pd.kp * 0.1 - pd.kd * 0.2))
+                        .clamp(cfg.task.action_low[j], cfg.task.action_high[j]);
+                    assert!((v as f64 - u).abs() < 1e-5, "g {g} joint {j}: {v}");
+                }
+            }
+        }
+        // Scaled by 4 the wrist's torque (limit 1 N m) is on its bound, by 0.5 not.
+        assert_eq!(c.candidates[h * m + m - 1], 1.0);
+        assert!(c.candidates[m - 1] < 1.0);
     }
 }

@@ -922,3 +922,83 @@ fn planner_config_is_a_tagged_enum() {
         .expect("plan");
     assert!(plan.action[0].abs() <= 0.1);
 }
+
+#[test]
+fn a_cheaper_candidate_is_the_plan_and_a_dearer_one_changes_nothing() {
+    // `Planner::set_candidates` (the controller's PD prior): random shooting with few
+    // draws and CEM with a narrow search, each handed the sequence a wide CEM finds.
+    let model = Linear::point_mass(0.1);
+    let c = point_mass_cost();
+    let h = 8;
+    let cem = |samples: usize, iterations: usize, var: f32, seed: u64| {
+        let params = mbmpc::planner::cem::CemParams {
+            horizon: h,
+            samples,
+            elites: 2.min(samples),
+            iterations,
+            init_mean: PerDim::Scalar(0.0),
+            init_var: PerDim::Scalar(var),
+            alpha: 0.0,
+        };
+        Cem::new(
+            Bounds::new(&[-2.0], &[2.0]).expect("bounds"),
+            params,
+            seed,
+            1,
+        )
+        .expect("cem")
+    };
+    let x0 = [1.0f32, 0.0];
+    let mut wide = cem(500, 10, 1.0, 1);
+    wide.plan(&model, &c, &x0).expect("plan");
+    let good = wide.mean().to_vec();
+    let v_good = sequence_cost(&model, &c, &x0, &good);
+    // Pushing away from the origin at the bound: dearer than anything either finds.
+    let bad = vec![2.0f32; h];
+    let v_bad = sequence_cost(&model, &c, &x0, &bad);
+    let planners = || -> Vec<Box<dyn Planner>> {
+        vec![
+            Box::new(point_mass_shooting(h, 3, 7, false)),
+            Box::new(cem(6, 1, 0.01, 7)),
+        ]
+    };
+    for ((mut with_good, mut with_bad), mut without) in
+        planners().into_iter().zip(planners()).zip(planners())
+    {
+        let kind = without.kind();
+        let own = without.plan(&model, &c, &x0).expect("plan");
+        assert!(
+            v_good < own.predicted_cost && own.predicted_cost < v_bad,
+            "{kind}: the test needs {v_good} < {} < {v_bad}",
+            own.predicted_cost
+        );
+        // Among dearer ones, before and after it: each is scored as itself.
+        let mut three = bad.clone();
+        three.extend_from_slice(&good);
+        three.extend(bad.iter().map(|u| -u));
+        with_good.set_candidates(&three);
+        let plan = with_good.plan(&model, &c, &x0).expect("plan");
+        assert!(
+            plan.predicted_cost <= v_good + 1e-5,
+            "{kind}: {} vs {v_good}",
+            plan.predicted_cost
+        );
+        assert_eq!(plan.action[0], good[0], "{kind}");
+        assert!(
+            (plan.predicted_cost - v_good).abs() < 1e-4,
+            "{kind}: the cost of another"
+        );
+        with_bad.set_candidates(&bad);
+        assert_eq!(with_bad.plan(&model, &c, &x0).expect("plan"), own, "{kind}");
+        // Reset forgets the candidates: the next plan is the planner's own again.
+        with_good.reset();
+        with_good.reseed(7);
+        without.reset();
+        without.reseed(7);
+        assert_eq!(
+            with_good.plan(&model, &c, &x0).expect("plan"),
+            without.plan(&model, &c, &x0).expect("plan"),
+            "{kind}"
+        );
+    }
+}

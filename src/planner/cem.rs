@@ -19,6 +19,12 @@
 //! one cheapest after its refinement becomes the mean: it gives the action and the next
 //! call's warm start. CEM finds the basin; the gradient goes down it.
 //!
+//! Candidates (a choice beyond the thesis' Algorithm 4, off unless given): sequences
+//! handed over by [`Planner::set_candidates`] (the controller's PD prior,
+//! `[experiment] pd_candidates`) are scored at the start of the call. When the cheapest
+//! of them is cheaper than the warm start, the first iteration samples around it
+//! instead; when it is still cheaper than the final (refined) mean, it is the plan.
+//!
 //! Sampling (`[planner] sampling`): by default each draw is `mean + sd · z` with z
 //! standard normal, clipped to the bounds, so a wide variance puts many draws on the
 //! bounds themselves. `"truncated"` draws as Chua et al.'s `CEMOptimizer` does instead:
@@ -34,7 +40,8 @@ use super::gradient::GradientDescent;
 use super::population::{Lanes, Population, Sampler};
 use super::rollout::FoldedSet;
 use super::{
-    argmin_finite, check_dims, Bounds, Dynamics, Fallback, PerDim, Plan, PlanError, Planner,
+    argmin_finite, check_dims, Bounds, Candidates, Dynamics, Fallback, PerDim, Plan, PlanError,
+    Planner,
 };
 use crate::cost::Cost;
 
@@ -160,6 +167,8 @@ pub struct Cem {
     seq: Vec<f32>,
     chosen: Vec<f32>,
     sampling: Sampling,
+    /// [`Planner::set_candidates`]' sequences.
+    extra: Candidates,
 }
 
 impl Cem {
@@ -214,6 +223,7 @@ impl Cem {
             seq: vec![0.0; h * m],
             chosen: vec![0.0; h * m],
             sampling: Sampling::Clipped,
+            extra: Candidates::default(),
             bounds,
         };
         cem.reset();
@@ -319,6 +329,11 @@ impl Planner for Cem {
     fn reset(&mut self) {
         self.mean = self.init_mean.repeat(self.horizon);
         self.warm = false;
+        self.extra.clear();
+    }
+
+    fn set_candidates(&mut self, seqs: &[f32]) {
+        self.extra.set(&self.bounds, self.horizon, seqs);
     }
 
     fn reseed(&mut self, seed: u64) {
@@ -340,6 +355,23 @@ impl Planner for Cem {
         }
         let model_in = model;
         let model = self.folded.load(model);
+        let hm = h * m;
+        // The cheapest candidate ([`Planner::set_candidates`]), if any has a finite cost:
+        // CEM starts from it when the warm start is not cheaper (module docs).
+        let mut best_extra: Option<(f32, usize)> = None;
+        if self.extra.count() > 0 {
+            let scratch = self.population.scratch();
+            let costs = self.extra.score(&model, cost, x0, h, scratch);
+            if let Some(j) = argmin_finite(costs) {
+                best_extra = Some((costs[j], j));
+                let scratch = self.population.scratch();
+                model.costs(cost, x0, &self.mean, 1, h, m, &mut self.one_cost, scratch);
+                let warm_cost = self.one_cost[0];
+                if warm_cost.is_nan() || warm_cost > costs[j] {
+                    self.mean.copy_from_slice(self.extra.sequence(j));
+                }
+            }
+        }
         let mut best: Option<(f32, usize)> = None;
         // How many of `elite_seqs` hold this call's last refit's elites.
         let mut n_last = 0;
@@ -380,7 +412,6 @@ impl Planner for Cem {
             if n_elites == 0 {
                 break;
             }
-            let hm = h * m;
             if self.refine.is_some() {
                 for (&i, c) in self.order.iter().zip(self.elite_costs.iter_mut()) {
                     *c = costs[i];
@@ -415,6 +446,13 @@ impl Planner for Cem {
         let mut mean_cost = self.one_cost[0];
         if self.refine.is_some() {
             mean_cost = self.refine_mean(model_in, cost, x0, mean_cost, n_last)?;
+        }
+        // The candidate itself when the result is not cheaper (or not finite).
+        if let Some((c, j)) = best_extra {
+            if mean_cost.is_nan() || mean_cost > c {
+                self.mean.copy_from_slice(self.extra.sequence(j));
+                mean_cost = c;
+            }
         }
         if mean_cost.is_finite() {
             return Ok(Plan {

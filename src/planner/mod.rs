@@ -83,6 +83,12 @@ pub trait Planner: Send {
     fn horizon(&self) -> usize;
     /// The algorithm's config name ("random_shooting", "cem", "gradient").
     fn kind(&self) -> &'static str;
+    /// Sequences (each H × m, flat, clamped to the bounds; a partial last one is
+    /// dropped) to score beside the planner's own at the next calls, e.g. a prior
+    /// policy's actions held over the horizon; replaced by each call of this method,
+    /// none after [`Planner::reset`]. Random shooting and CEM use them (each planner's
+    /// module docs say how); gradient descent ignores them.
+    fn set_candidates(&mut self, _seqs: &[f32]) {}
 }
 
 /// A scalar or one value per action dimension.
@@ -267,6 +273,74 @@ fn default_lr() -> f32 {
 }
 fn default_candidates() -> usize {
     1
+}
+
+/// The sequences of [`Planner::set_candidates`] as random shooting and CEM keep them:
+/// each whole and clamped to the bounds, and a step-major copy for the batched rollout.
+#[derive(Debug, Default)]
+pub(crate) struct Candidates {
+    /// n × H × m, each sequence contiguous.
+    seqs: Vec<f32>,
+    /// The same step major, `[(t · n + j) · m + d]`, as [`rollout::StepModel::costs`]
+    /// takes a batch.
+    by_step: Vec<f32>,
+    costs: Vec<f32>,
+    /// H × m.
+    len: usize,
+}
+
+impl Candidates {
+    /// Keeps the whole H × m sequences of `seqs` (a partial last one dropped), clamped.
+    pub(crate) fn set(&mut self, bounds: &Bounds, horizon: usize, seqs: &[f32]) {
+        let m = bounds.dim();
+        self.len = (horizon * m).max(1);
+        self.seqs.clear();
+        self.seqs
+            .extend_from_slice(&seqs[..seqs.len() / self.len * self.len]);
+        bounds.clamp_rows(&mut self.seqs);
+        let n = self.count();
+        self.by_step.clear();
+        self.by_step.resize(self.seqs.len(), 0.0);
+        for (j, seq) in self.seqs.chunks_exact(self.len).enumerate() {
+            for (t, u) in seq.chunks_exact(m).enumerate() {
+                self.by_step[(t * n + j) * m..(t * n + j + 1) * m].copy_from_slice(u);
+            }
+        }
+    }
+
+    /// Forgets them.
+    pub(crate) fn clear(&mut self) {
+        self.seqs.clear();
+        self.by_step.clear();
+    }
+
+    /// How many there are.
+    pub(crate) fn count(&self) -> usize {
+        self.seqs.len() / self.len.max(1)
+    }
+
+    /// Each one's predicted cost V from `x0` (+inf where not finite), in their order.
+    pub(crate) fn score(
+        &mut self,
+        model: &rollout::StepModel,
+        cost: &Cost,
+        x0: &[f32],
+        horizon: usize,
+        sc: &mut rollout::Scratch,
+    ) -> &[f32] {
+        let n = self.count();
+        self.costs.resize(n, 0.0);
+        if n > 0 {
+            let m = self.len / horizon.max(1);
+            model.costs(cost, x0, &self.by_step, n, horizon, m, &mut self.costs, sc);
+        }
+        &self.costs
+    }
+
+    /// Sequence `j` (H × m).
+    pub(crate) fn sequence(&self, j: usize) -> &[f32] {
+        &self.seqs[j * self.len..(j + 1) * self.len]
+    }
 }
 
 /// Action bounds, checked: same length, finite, lo ≤ hi.

@@ -28,6 +28,11 @@
 //! `refine_candidates` n > 1 the n cheapest sequences (the carried-over one among them,
 //! with warm start) are each refined, and the one cheapest after its refinement gives
 //! the action: the cheapest draw is not always the one the gradient improves most.
+//!
+//! Candidates (also beyond Algorithm 3, off unless given): sequences handed over by
+//! [`Planner::set_candidates`] (the controller's PD prior, `[experiment]
+//! pd_candidates`) are scored beside the K draws and ranked with them, before a draw of
+//! equal cost.
 
 use rand::{RngCore, SeedableRng};
 use rand_pcg::Pcg64Mcg;
@@ -35,7 +40,8 @@ use rand_pcg::Pcg64Mcg;
 use super::population::{Lanes, Population, Sampler, LANES};
 use super::rollout::FoldedSet;
 use super::{
-    check_dims, Bounds, Dynamics, Fallback, GradientDescent, PerDim, Plan, PlanError, Planner,
+    check_dims, Bounds, Candidates, Dynamics, Fallback, GradientDescent, PerDim, Plan, PlanError,
+    Planner,
 };
 use crate::cost::Cost;
 
@@ -148,7 +154,12 @@ pub struct RandomShooting {
     seq: Vec<f32>,
     /// The sequence the action is taken from (H × m).
     chosen: Vec<f32>,
+    /// [`Planner::set_candidates`]' sequences.
+    extra: Candidates,
 }
+
+/// The first of [`Planner::set_candidates`]' sequences as an index in `top`.
+const EXTRA: usize = usize::MAX / 2;
 
 /// The candidate that is the previous plan carried over, not one of the draws.
 const PREVIOUS: usize = usize::MAX;
@@ -236,6 +247,7 @@ impl RandomShooting {
             warm: false,
             safe: bounds.safe_action(),
             one_cost: vec![0.0; 1],
+            extra: Candidates::default(),
             population: Population::new(samples, horizon, m, threads),
             folded: FoldedSet::default(),
             bounds,
@@ -265,6 +277,11 @@ impl RandomShooting {
 impl Planner for RandomShooting {
     fn reset(&mut self) {
         self.warm = false;
+        self.extra.clear();
+    }
+
+    fn set_candidates(&mut self, seqs: &[f32]) {
+        self.extra.set(&self.bounds, self.horizon, seqs);
     }
 
     fn reseed(&mut self, seed: u64) {
@@ -314,6 +331,14 @@ impl Planner for RandomShooting {
                 offer(c, PREVIOUS, true);
             }
         }
+        if self.extra.count() > 0 {
+            let costs = self.extra.score(&model, cost, x0, h, pop.scratch());
+            for (i, &c) in costs.iter().enumerate() {
+                if c.is_finite() {
+                    offer(c, EXTRA + i, true);
+                }
+            }
+        }
         if top.is_empty() {
             self.warm = false;
             return Ok(self.bounds.fallback(Fallback::NonFiniteCost));
@@ -323,6 +348,8 @@ impl Planner for RandomShooting {
         for (i, &(c, j)) in top.iter().enumerate() {
             if j == PREVIOUS {
                 self.seq.copy_from_slice(&self.prev);
+            } else if j >= EXTRA {
+                self.seq.copy_from_slice(self.extra.sequence(j - EXTRA));
             } else {
                 pop.sequence(j, &mut self.seq);
             }
