@@ -207,7 +207,7 @@ impl Controller {
             self.pd_noise = centred;
         }
         let u = (0..m)
-            .map(|j| pd.kp * (pd.target[j] - x[j]) - pd.kd * x[nj + j] + self.pd_noise[j])
+            .map(|j| pd.feedback(x, nj, j) + self.pd_noise[j])
             .collect();
         Action {
             u,
@@ -226,14 +226,16 @@ impl Controller {
         };
         let t = &self.config.task;
         let nj = self.config.plant.joints.len();
-        let h = self.planner.horizon();
+        let (h, m) = (self.planner.horizon(), t.action_low.len());
         for &g in &self.config.experiment.pd_candidates {
-            for _ in 0..h {
-                for j in 0..t.action_low.len() {
-                    let u = g * (pd.kp * (pd.target[j] - x[j]) - pd.kd * x[nj + j]);
-                    self.candidates
-                        .push(u.clamp(t.action_low[j], t.action_high[j]) as f32);
-                }
+            let start = self.candidates.len();
+            self.candidates.extend((0..m).map(|j| {
+                let u = g * pd.feedback(x, nj, j);
+                u.clamp(t.action_low[j], t.action_high[j]) as f32
+            }));
+            // The same action at every step of the horizon.
+            for _ in 1..h {
+                self.candidates.extend_from_within(start..start + m);
             }
         }
     }

@@ -63,6 +63,14 @@ pub struct PdConfig {
     pub noise_correlation: f64,
 }
 
+impl PdConfig {
+    /// The PD's torque on actuator `j` without its noise, Kp (q_r − q) − Kd q̇, in state
+    /// `x` laid out [q (`joints`), q̇ (`joints`), …].
+    pub fn feedback(&self, x: &[f64], joints: usize, j: usize) -> f64 {
+        self.kp * (self.target[j] - x[j]) - self.kd * x[joints + j]
+    }
+}
+
 fn default_pd_noise() -> f64 {
     0.1
 }

@@ -355,7 +355,6 @@ impl Planner for Cem {
         }
         let model_in = model;
         let model = self.folded.load(model);
-        let hm = h * m;
         // The cheapest candidate ([`Planner::set_candidates`]), if any has a finite cost:
         // CEM starts from it when the warm start is not cheaper (module docs).
         let mut best_extra: Option<(f32, usize)> = None;
@@ -368,7 +367,7 @@ impl Planner for Cem {
                 model.costs(cost, x0, &self.mean, 1, h, m, &mut self.one_cost, scratch);
                 let warm_cost = self.one_cost[0];
                 if warm_cost.is_nan() || warm_cost > costs[j] {
-                    self.mean.copy_from_slice(self.extra.sequence(j));
+                    self.extra.copy_sequence(j, &mut self.mean);
                 }
             }
         }
@@ -412,6 +411,7 @@ impl Planner for Cem {
             if n_elites == 0 {
                 break;
             }
+            let hm = h * m;
             if self.refine.is_some() {
                 for (&i, c) in self.order.iter().zip(self.elite_costs.iter_mut()) {
                     *c = costs[i];
@@ -450,7 +450,7 @@ impl Planner for Cem {
         // The candidate itself when the result is not cheaper (or not finite).
         if let Some((c, j)) = best_extra {
             if mean_cost.is_nan() || mean_cost > c {
-                self.mean.copy_from_slice(self.extra.sequence(j));
+                self.extra.copy_sequence(j, &mut self.mean);
                 mean_cost = c;
             }
         }

@@ -276,47 +276,45 @@ fn default_candidates() -> usize {
 }
 
 /// The sequences of [`Planner::set_candidates`] as random shooting and CEM keep them:
-/// each whole and clamped to the bounds, and a step-major copy for the batched rollout.
+/// whole, clamped to the bounds, laid out step major as the batched rollout takes them.
 #[derive(Debug, Default)]
 pub(crate) struct Candidates {
-    /// n × H × m, each sequence contiguous.
-    seqs: Vec<f32>,
-    /// The same step major, `[(t · n + j) · m + d]`, as [`rollout::StepModel::costs`]
-    /// takes a batch.
+    /// `[(t · n + j) · m + d]` for sequence j of n, step t, dimension d
+    /// ([`rollout::StepModel::costs`]' layout).
     by_step: Vec<f32>,
     costs: Vec<f32>,
-    /// H × m.
-    len: usize,
+    n: usize,
+    m: usize,
 }
 
 impl Candidates {
-    /// Keeps the whole H × m sequences of `seqs` (a partial last one dropped), clamped.
+    /// Keeps the whole H × m sequences of `seqs` (each contiguous; a partial last one
+    /// dropped), clamped.
     pub(crate) fn set(&mut self, bounds: &Bounds, horizon: usize, seqs: &[f32]) {
         let m = bounds.dim();
-        self.len = (horizon * m).max(1);
-        self.seqs.clear();
-        self.seqs
-            .extend_from_slice(&seqs[..seqs.len() / self.len * self.len]);
-        bounds.clamp_rows(&mut self.seqs);
-        let n = self.count();
+        let hm = horizon * m;
+        self.m = m;
+        self.n = seqs.len().checked_div(hm).unwrap_or(0);
         self.by_step.clear();
-        self.by_step.resize(self.seqs.len(), 0.0);
-        for (j, seq) in self.seqs.chunks_exact(self.len).enumerate() {
+        self.by_step.resize(self.n * hm, 0.0);
+        for (j, seq) in seqs.chunks_exact(hm).enumerate() {
             for (t, u) in seq.chunks_exact(m).enumerate() {
-                self.by_step[(t * n + j) * m..(t * n + j + 1) * m].copy_from_slice(u);
+                let at = (t * self.n + j) * m;
+                self.by_step[at..at + m].copy_from_slice(u);
             }
         }
+        bounds.clamp_rows(&mut self.by_step);
     }
 
     /// Forgets them.
     pub(crate) fn clear(&mut self) {
-        self.seqs.clear();
+        self.n = 0;
         self.by_step.clear();
     }
 
     /// How many there are.
     pub(crate) fn count(&self) -> usize {
-        self.seqs.len() / self.len.max(1)
+        self.n
     }
 
     /// Each one's predicted cost V from `x0` (+inf where not finite), in their order.
@@ -328,18 +326,21 @@ impl Candidates {
         horizon: usize,
         sc: &mut rollout::Scratch,
     ) -> &[f32] {
-        let n = self.count();
-        self.costs.resize(n, 0.0);
-        if n > 0 {
-            let m = self.len / horizon.max(1);
+        self.costs.resize(self.n, 0.0);
+        if self.n > 0 {
+            let (n, m) = (self.n, self.m);
             model.costs(cost, x0, &self.by_step, n, horizon, m, &mut self.costs, sc);
         }
         &self.costs
     }
 
-    /// Sequence `j` (H × m).
-    pub(crate) fn sequence(&self, j: usize) -> &[f32] {
-        &self.seqs[j * self.len..(j + 1) * self.len]
+    /// Copies sequence `j` into `out` (H × m).
+    pub(crate) fn copy_sequence(&self, j: usize, out: &mut [f32]) {
+        let (n, m) = (self.n, self.m);
+        for (t, u) in out.chunks_exact_mut(m).enumerate() {
+            let at = (t * n + j) * m;
+            u.copy_from_slice(&self.by_step[at..at + m]);
+        }
     }
 }
 

@@ -349,7 +349,7 @@ impl Planner for RandomShooting {
             if j == PREVIOUS {
                 self.seq.copy_from_slice(&self.prev);
             } else if j >= EXTRA {
-                self.seq.copy_from_slice(self.extra.sequence(j - EXTRA));
+                self.extra.copy_sequence(j - EXTRA, &mut self.seq);
             } else {
                 pop.sequence(j, &mut self.seq);
             }
