@@ -326,6 +326,8 @@ impl Default for LcmConfig {
 #[derive(Debug, Clone)]
 pub struct Channels {
     pub state: String,
+    /// The plant's samples inside each control period (`[model] substate_samples`).
+    pub substates: String,
     pub command: String,
     pub episode: String,
     pub report: String,
@@ -336,9 +338,10 @@ pub struct Channels {
 
 impl Channels {
     /// Every channel of the run.
-    pub fn all(&self) -> [&str; 7] {
+    pub fn all(&self) -> [&str; 8] {
         [
             &self.state,
+            &self.substates,
             &self.command,
             &self.episode,
             &self.report,
@@ -366,6 +369,7 @@ impl LcmConfig {
         let p = &self.prefix;
         Channels {
             state: format!("{p}STATE"),
+            substates: format!("{p}SUBSTATES"),
             command: format!("{p}COMMAND"),
             episode: format!("{p}EPISODE"),
             report: format!("{p}EPISODE_REPORT"),
@@ -628,6 +632,13 @@ impl Config {
                 "must be finite and at least 0".into(),
             ));
         }
+        if self.model.substate_samples > 64 {
+            return Err((
+                "model.substate_samples".into(),
+                "must be at most 64 (and fewer than the physics substeps of a control period)"
+                    .into(),
+            ));
+        }
         if !(1..=10).contains(&self.model.failed_episode_copies) {
             return Err((
                 "model.failed_episode_copies".into(),
@@ -843,6 +854,16 @@ mod tests {
     }
 
     #[test]
+    fn substate_samples_are_bounded() {
+        let cem = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/insertion-cem.toml");
+        assert_eq!(invalid_key(&cem, &["model.substate_samples=4"]), None);
+        assert_eq!(
+            invalid_key(&cem, &["model.substate_samples=65"]).as_deref(),
+            Some("model.substate_samples")
+        );
+    }
+
+    #[test]
     fn every_shipped_config_loads() {
         let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
         let mut copies = std::collections::BTreeMap::new();
@@ -856,6 +877,9 @@ mod tests {
             let pd = &loaded.config.experiment.pd_candidates;
             // An option, off in every config (docs/insertion.md, twenty-fourth session).
             assert!(pd.is_empty(), "{name}: experiment.pd_candidates {pd:?}");
+            let samples = loaded.config.model.substate_samples;
+            // An option, off in every config (docs/insertion.md, twenty-fifth session).
+            assert_eq!(samples, 0, "{name}: model.substate_samples");
             copies.insert(name, loaded.config.model.failed_episode_copies);
         }
         assert_eq!(copies.len(), 10, "{copies:?}");

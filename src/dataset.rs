@@ -123,7 +123,26 @@ impl DatasetWriter {
 
     /// Appends one row (buffered; see `sync`).
     pub fn append(&mut self, row: &Row) -> Result<(), DatasetError> {
-        let n = 3 + row.x.len() + row.u.len() + row.x_next.len();
+        let values: Vec<f64> = row
+            .x
+            .iter()
+            .chain(&row.u)
+            .chain(&row.x_next)
+            .copied()
+            .collect();
+        self.append_values(row.iteration, row.episode, row.step, &values)
+    }
+
+    /// Appends a row of the three keys and `values` (buffered; see `sync`): the form of
+    /// both `dataset.csv` and `substates.csv`.
+    pub fn append_values(
+        &mut self,
+        iteration: i32,
+        episode: i32,
+        step: i64,
+        values: &[f64],
+    ) -> Result<(), DatasetError> {
+        let n = 3 + values.len();
         if n != self.columns {
             return Err(DatasetError::Row {
                 path: self.path.clone(),
@@ -132,12 +151,10 @@ impl DatasetWriter {
             });
         }
         let mut fields: Vec<String> = Vec::with_capacity(n);
-        fields.push(row.iteration.to_string());
-        fields.push(row.episode.to_string());
-        fields.push(row.step.to_string());
-        for v in row.x.iter().chain(&row.u).chain(&row.x_next) {
-            fields.push(format_f64(*v));
-        }
+        fields.push(iteration.to_string());
+        fields.push(episode.to_string());
+        fields.push(step.to_string());
+        fields.extend(values.iter().map(|&v| format_f64(v)));
         self.write_record(fields.iter().map(String::as_str))
     }
 
@@ -168,12 +185,104 @@ pub fn read_rows(
     state_dim: usize,
     action_dim: usize,
 ) -> Result<Vec<Row>, DatasetError> {
+    let rows = read_keyed(path, 3 + 2 * state_dim + action_dim)?;
+    Ok(rows
+        .into_iter()
+        .map(|(iteration, episode, step, vals)| Row {
+            iteration,
+            episode,
+            step,
+            x: vals[..state_dim].to_vec(),
+            u: vals[state_dim..state_dim + action_dim].to_vec(),
+            x_next: vals[state_dim + action_dim..].to_vec(),
+        })
+        .collect())
+}
+
+/// The header of `substates.csv`: the keys of the period (its step is the transition's
+/// of `dataset.csv`), where in the period the sample lies, and the state.
+pub fn substates_header(state_names: &[String]) -> Vec<String> {
+    let mut h = vec![
+        "iteration".into(),
+        "episode".into(),
+        "step".into(),
+        "fraction".into(),
+    ];
+    h.extend(state_names.iter().cloned());
+    h
+}
+
+/// The states sampled inside each control period, by (iteration, episode, step), each
+/// with its fraction of the period, in the file's order.
+pub type Substates = std::collections::BTreeMap<(i32, i32, i64), Vec<(f64, Vec<f64>)>>;
+
+/// Reads `substates.csv`.
+pub fn read_substates(path: &Path, state_dim: usize) -> Result<Substates, DatasetError> {
+    let mut out = Substates::new();
+    for (iteration, episode, step, vals) in read_keyed(path, 4 + state_dim)? {
+        out.entry((iteration, episode, step))
+            .or_default()
+            .push((vals[0], vals[1..].to_vec()));
+    }
+    Ok(out)
+}
+
+/// The transitions that start inside a control period: for each period k of `rows`
+/// whose next period k+1 is there too, and each fraction f sampled in both, the row from
+/// the state at k + f to the state at k + 1 + f. Its action is the two commands it spans
+/// weighted by time, (1 − f)·u_k + f·u_k+1 (exact for the torques' impulse). Rows keep
+/// their period's keys, so the training window and the failed-episode copies treat
+/// them as their period's. Periods without samples add nothing.
+pub fn substate_rows(rows: &[Row], subs: &Substates) -> Vec<Row> {
+    let by_key: std::collections::HashMap<(i32, i32, i64), &Row> = rows
+        .iter()
+        .map(|r| ((r.iteration, r.episode, r.step), r))
+        .collect();
+    let mut out = Vec::new();
+    for a in rows {
+        let Some(b) = by_key.get(&(a.iteration, a.episode, a.step + 1)) else {
+            continue;
+        };
+        let (Some(here), Some(there)) = (
+            subs.get(&(a.iteration, a.episode, a.step)),
+            subs.get(&(a.iteration, a.episode, a.step + 1)),
+        ) else {
+            continue;
+        };
+        for (f, x) in here {
+            let Some((_, x_next)) = there.iter().find(|(g, _)| (g - f).abs() < 1e-9) else {
+                continue;
+            };
+            if x.len() != a.x.len() || x_next.len() != a.x.len() || !(*f > 0.0 && *f < 1.0) {
+                continue;
+            }
+            out.push(Row {
+                iteration: a.iteration,
+                episode: a.episode,
+                step: a.step,
+                x: x.clone(),
+                u: a.u
+                    .iter()
+                    .zip(&b.u)
+                    .map(|(p, q)| (1.0 - f) * p + f * q)
+                    .collect(),
+                x_next: x_next.clone(),
+            });
+        }
+    }
+    out
+}
+
+/// A row of the three keys (iteration, episode, step) and its numbers.
+type Keyed = (i32, i32, i64, Vec<f64>);
+
+/// Reads a CSV of the three keys and `want` − 3 numbers.
+fn read_keyed(path: &Path, want: usize) -> Result<Vec<Keyed>, DatasetError> {
     let csv_err = |source| DatasetError::Csv {
         path: path.to_path_buf(),
         source,
     };
     let mut r = csv::Reader::from_path(path).map_err(csv_err)?;
-    let want = 3 + 2 * state_dim + action_dim;
     let hdr = r.headers().map_err(csv_err)?.clone();
     if hdr.len() != want {
         return Err(DatasetError::Header {
@@ -206,14 +315,7 @@ pub fn read_rows(
                 .map_err(|e| bad(format!("column {}: {e}", &hdr[i])))?;
             vals.push(v);
         }
-        rows.push(Row {
-            iteration: int(0)? as i32,
-            episode: int(1)? as i32,
-            step: int(2)?,
-            x: vals[..state_dim].to_vec(),
-            u: vals[state_dim..state_dim + action_dim].to_vec(),
-            x_next: vals[state_dim + action_dim..].to_vec(),
-        });
+        rows.push((int(0)? as i32, int(1)? as i32, int(2)?, vals));
     }
     Ok(rows)
 }
@@ -305,6 +407,79 @@ pub fn to_transitions(rows: &[Row], state_dim: usize, action_dim: usize) -> Tran
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn row(iteration: i32, episode: i32, step: i64, x: f64, u: f64) -> Row {
+        Row {
+            iteration,
+            episode,
+            step,
+            x: vec![x],
+            u: vec![u],
+            x_next: vec![x + 1.0],
+        }
+    }
+
+    /// A sample at k + f and the one at k + 1 + f make a row, its action the commands
+    /// weighted by time; a period without a next period, without samples on either side,
+    /// or whose fraction is not sampled in the next one makes none.
+    #[test]
+    fn substate_rows_pair_each_sample_with_the_next_periods() {
+        let rows = vec![
+            row(1, 0, 0, 0.0, 2.0),
+            row(1, 0, 1, 1.0, 4.0),
+            row(1, 0, 2, 2.0, 8.0),
+            row(1, 0, 3, 3.0, 16.0),
+            row(1, 1, 0, 0.0, 1.0),
+        ];
+        let mut subs = Substates::new();
+        let s = |f: f64, v: f64| (f, vec![v]);
+        subs.insert((1, 0, 0), vec![s(0.25, 0.25), s(0.5, 0.5)]);
+        subs.insert((1, 0, 1), vec![s(0.25, 1.25), s(0.5, 1.5)]);
+        subs.insert((1, 0, 2), vec![s(0.75, 2.75)]);
+        subs.insert((1, 0, 3), vec![s(0.75, 3.75)]);
+        // Episode 1 has samples but only one period.
+        subs.insert((1, 1, 0), vec![s(0.5, 0.5)]);
+        let got = substate_rows(&rows, &subs);
+        let made = |step: i64, x: f64, u: f64, x_next: f64| Row {
+            iteration: 1,
+            episode: 0,
+            step,
+            x: vec![x],
+            u: vec![u],
+            x_next: vec![x_next],
+        };
+        let want = vec![
+            made(0, 0.25, 0.75 * 2.0 + 0.25 * 4.0, 1.25),
+            made(0, 0.5, 3.0, 1.5),
+            // Period 1 → 2: 0.25 and 0.5 are not sampled in period 2.
+            made(2, 2.75, 0.25 * 8.0 + 0.75 * 16.0, 3.75),
+        ];
+        assert_eq!(got, want);
+        assert!(substate_rows(&rows, &Substates::new()).is_empty());
+    }
+
+    #[test]
+    fn substates_round_trip() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("substates.csv");
+        let h = substates_header(&["q_a".into(), "qd_a".into()]);
+        assert_eq!(h[..4], ["iteration", "episode", "step", "fraction"]);
+        let mut w = DatasetWriter::open(&path, &h).unwrap();
+        w.append_values(2, 1, 7, &[0.2, 1.0 / 3.0, -1e-7]).unwrap();
+        w.append_values(2, 1, 7, &[0.4, 2.0, 3.0]).unwrap();
+        assert!(
+            w.append_values(2, 1, 8, &[0.4, 2.0]).is_err(),
+            "a value short"
+        );
+        w.sync().unwrap();
+        let got = read_substates(&path, 2).unwrap();
+        assert_eq!(got.len(), 1);
+        assert_eq!(
+            got[&(2, 1, 7)],
+            vec![(0.2, vec![1.0 / 3.0, -1e-7]), (0.4, vec![2.0, 3.0])]
+        );
+        assert!(read_substates(&path, 3).is_err(), "the wrong width");
+    }
 
     #[test]
     fn round_trip_and_header_check() {

@@ -12,7 +12,9 @@ use anyhow::{Context, Result};
 use crate::config::Config;
 use crate::control::state_vector;
 use crate::dataset::{self, DatasetWriter, Row};
-use crate::msg::{episode_control_t, episode_report_t, robot_command_t, robot_state_t};
+use crate::msg::{
+    episode_control_t, episode_report_t, robot_command_t, robot_state_t, robot_substates_t,
+};
 use crate::proc::{self, Heartbeat};
 
 /// Accumulates one episode.
@@ -64,7 +66,15 @@ pub struct Logger {
     /// States waiting for the command they say was applied, with their arrival time
     /// ([`Logger::state_arrived`]).
     held: VecDeque<(robot_state_t, Instant)>,
+    /// `substates.csv`, with `[model] substate_samples` > 0.
+    substates: Option<DatasetWriter>,
+    /// The samples of the periods whose transitions are not written yet, by (iteration,
+    /// episode, seq of the state that ends the period).
+    samples: BTreeMap<(i32, i32, i64), robot_substates_t>,
 }
+
+/// Periods' samples kept waiting for their transitions at most (the oldest go first).
+const SAMPLES_KEPT: usize = 256;
 
 /// How long a state waits for the command it says was applied before it is taken as a
 /// gap. Commands and states come from different processes, and on a loaded machine the
@@ -78,6 +88,15 @@ impl Logger {
             .with_context(|| format!("creating {}", out_dir.display()))?;
         let header = dataset::header(&config.state_names(), &config.action_names());
         let writer = DatasetWriter::open(&out_dir.join("dataset.csv"), &header)?;
+        let substates = if config.model.substate_samples > 0 {
+            let header = dataset::substates_header(&config.state_names());
+            Some(DatasetWriter::open(
+                &out_dir.join("substates.csv"),
+                &header,
+            )?)
+        } else {
+            None
+        };
         Ok(Logger {
             config: config.clone(),
             writer,
@@ -85,7 +104,43 @@ impl Logger {
             steps_of: BTreeMap::new(),
             dropped: 0,
             held: VecDeque::new(),
+            substates,
+            samples: BTreeMap::new(),
         })
+    }
+
+    /// The states sampled inside a period arrived: kept until the transition of that
+    /// period is written (then they go to `substates.csv` beside it). A message of the
+    /// wrong shape or with a non-finite value is dropped and counted; without
+    /// `[model] substate_samples` the messages are ignored.
+    pub fn on_substates(&mut self, msg: robot_substates_t) {
+        if self.substates.is_none() {
+            return;
+        }
+        let n = self.config.state_dim();
+        let k = msg.num_samples.max(0) as usize;
+        let well_formed = k > 0
+            && msg.state_dim as usize == n
+            && msg.fraction.len() == k
+            && msg.state.len() == k
+            && msg.fraction.iter().all(|f| *f > 0.0 && *f < 1.0)
+            && msg
+                .state
+                .iter()
+                .all(|x| x.len() == n && x.iter().all(|v| v.is_finite()));
+        if !well_formed {
+            eprintln!(
+                "log: substates of iteration {} episode {} seq {} are malformed; dropped",
+                msg.iteration, msg.episode, msg.seq
+            );
+            self.dropped += 1;
+            return;
+        }
+        self.samples
+            .insert((msg.iteration, msg.episode, msg.seq), msg);
+        while self.samples.len() > SAMPLES_KEPT {
+            self.samples.pop_first();
+        }
     }
 
     /// A state arrived at `now`: handled in arrival order, each once the command it
@@ -226,6 +281,16 @@ impl Logger {
                     };
                     ep.input_cost += row.u.iter().map(|v| v * v).sum::<f64>();
                     self.writer.append(&row)?;
+                    let key = (ep.iteration, ep.episode, st.seq);
+                    if let (Some(w), Some(s)) = (self.substates.as_mut(), self.samples.remove(&key))
+                    {
+                        for (f, x) in s.fraction.iter().zip(&s.state) {
+                            let mut v = Vec::with_capacity(1 + x.len());
+                            v.push(*f);
+                            v.extend_from_slice(x);
+                            w.append_values(row.iteration, row.episode, row.step, &v)?;
+                        }
+                    }
                     ep.rows += 1;
                     ep.state_cost += self.config.task.eval_cost(&x);
                 }
@@ -250,6 +315,11 @@ impl Logger {
             return Ok(None);
         };
         self.writer.sync()?;
+        if let Some(w) = self.substates.as_mut() {
+            w.sync()?;
+        }
+        let key = (ep.iteration, ep.episode);
+        self.samples.retain(|k, _| (k.0, k.1) != key);
         let steps_taken = ep.expected - 1;
         let x_final = ep.last_x.clone().unwrap_or_default();
         let completed = last.is_some_and(|s| s.status == robot_state_t::STATUS_DONE)
@@ -291,9 +361,10 @@ pub fn run(config: &Config, out_dir: &Path) -> Result<()> {
     // (a command arrives after the state it answers; it usually arrives before the next
     // state too, and when it does not, that state waits for it: Logger::state_arrived).
     let pattern = format!(
-        "({}|{}|{})",
+        "({}|{}|{}|{})",
         escape_channel(&ch.episode),
         escape_channel(&ch.state),
+        escape_channel(&ch.substates),
         escape_channel(&ch.command)
     );
     let inbox = lcm.subscribe_raw_pattern(&pattern, 10_000)?;
@@ -308,6 +379,11 @@ pub fn run(config: &Config, out_dir: &Path) -> Result<()> {
                 if raw.channel == ch.state {
                     match robot_state_t::decode(data) {
                         Ok(st) => reports.extend(logger.state_arrived(st, Instant::now())?),
+                        Err(_) => logger.dropped += 1,
+                    }
+                } else if raw.channel == ch.substates {
+                    match robot_substates_t::decode(data) {
+                        Ok(msg) => logger.on_substates(msg),
                         Err(_) => logger.dropped += 1,
                     }
                 } else if raw.channel == ch.command {
@@ -414,6 +490,79 @@ mod tests {
         assert_eq!(rows.len(), 2);
         assert_eq!(rows[1].step, 3);
         assert_eq!(rows[1].u, vec![3.0]);
+    }
+
+    /// With `[model] substate_samples`, each period's samples go to substates.csv beside
+    /// its transition, under its step; a period without samples writes none, a malformed
+    /// message is dropped and counted, and samples of periods never written are forgotten
+    /// when their episode ends.
+    #[test]
+    fn writes_each_periods_samples_beside_its_transition() {
+        let path =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/cartpole-shooting.toml");
+        let cfg = crate::config::load(&path, &["model.substate_samples=2".into()])
+            .unwrap()
+            .config;
+        let dir = tempfile::tempdir().unwrap();
+        let mut log = Logger::open(&cfg, dir.path()).unwrap();
+        let subs = |seq: i64, v: f64| robot_substates_t {
+            seq,
+            iteration: 1,
+            episode: 0,
+            num_samples: 2,
+            fraction: vec![1.0 / 3.0, 2.0 / 3.0],
+            state_dim: 4,
+            state: vec![vec![v, 0.0, 0.0, 0.0], vec![v + 0.5, 0.0, 0.0, 0.0]],
+            ..Default::default()
+        };
+        let run = robot_state_t::STATUS_RUNNING;
+        log.on_state(&state(0, run, 0.1)).unwrap();
+        log.on_command(command(0, 1.0));
+        log.on_substates(subs(1, 10.0));
+        log.on_state(&state(1, run, 0.1)).unwrap();
+        log.on_command(command(1, 2.0));
+        // Period 2's samples never come; period 3's are malformed (a third state short).
+        log.on_state(&state(2, run, 0.1)).unwrap();
+        log.on_command(command(2, 3.0));
+        let mut bad = subs(3, 30.0);
+        bad.state[1].pop();
+        log.on_substates(bad);
+        log.on_state(&state(3, run, 0.1)).unwrap();
+        log.on_command(command(3, 4.0));
+        log.on_substates(subs(4, 40.0));
+        // Samples of a period whose transition is never written: forgotten at the end.
+        log.on_substates(subs(9, 90.0));
+        let report = log
+            .on_state(&state(4, robot_state_t::STATUS_DONE, 0.2))
+            .unwrap()
+            .expect("report at DONE");
+        assert_eq!(report.rows_written, 4);
+        assert_eq!(report.dropped, 1, "the malformed samples");
+        assert!(log.samples.is_empty(), "{:?}", log.samples.keys());
+        let got = crate::dataset::read_substates(&dir.path().join("substates.csv"), 4).unwrap();
+        let keys: Vec<_> = got.keys().copied().collect();
+        assert_eq!(keys, vec![(1, 0, 0), (1, 0, 3)], "periods 0→1 and 3→4");
+        assert_eq!(got[&(1, 0, 3)][0], (1.0 / 3.0, vec![40.0, 0.0, 0.0, 0.0]));
+        assert_eq!(got[&(1, 0, 3)][1], (2.0 / 3.0, vec![40.5, 0.0, 0.0, 0.0]));
+    }
+
+    /// Without `[model] substate_samples` there is no substates.csv and samples are
+    /// ignored.
+    #[test]
+    fn ignores_samples_when_not_configured() {
+        let (mut log, dir) = open_log();
+        log.on_substates(robot_substates_t {
+            seq: 1,
+            iteration: 1,
+            num_samples: 1,
+            fraction: vec![0.5],
+            state_dim: 4,
+            state: vec![vec![0.0; 4]],
+            ..Default::default()
+        });
+        assert!(log.samples.is_empty());
+        assert_eq!(log.dropped, 0);
+        assert!(!dir.path().join("substates.csv").exists());
     }
 
     /// The command of step k reaching the log after the state of step k+1: that state

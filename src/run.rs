@@ -803,7 +803,7 @@ pub(crate) fn record_host(dir: &Path) {
 }
 
 /// Cuts a run directory back to its last fully completed iteration: iterations.csv to
-/// its consecutive complete rows 1..=k, dataset.csv and episodes.csv to the rows of
+/// its consecutive complete rows 1..=k, dataset.csv, substates.csv and episodes.csv to the rows of
 /// iterations <= k (iteration 0, the initial data, only when all its episodes are
 /// there), models/ to model-001..k, and removes half-written files. Returns where the
 /// loop continues.
@@ -863,6 +863,7 @@ pub fn prepare_resume(dir: &Path, cfg: &Config) -> Result<ResumePoint> {
     let keep_through = if initial_done { last } else { -1 };
     cut_after_iteration(&episodes, keep_through)?;
     cut_after_iteration(&dataset, keep_through)?;
+    cut_after_iteration(&dir.join("substates.csv"), keep_through)?;
     if !initial_done {
         initial_successes = 0;
     }

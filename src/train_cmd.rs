@@ -57,6 +57,19 @@ pub fn train_to_file(
         rows = dataset::episode_window(&rows, w, config.experiment.episodes);
         train_cfg.window_iterations = None;
     }
+    if config.model.substate_samples > 0 {
+        let path = data.with_file_name("substates.csv");
+        if path.is_file() {
+            let subs = dataset::read_substates(&path, n)?;
+            let extra = dataset::substate_rows(&rows, &subs);
+            eprintln!(
+                "train: {} rows from the states sampled inside the periods ({})",
+                extra.len(),
+                path.display()
+            );
+            rows.extend(extra);
+        }
+    }
     let (failed, added) = dataset::repeat_failed_episodes(
         &mut rows,
         config.model.failed_episode_copies,

@@ -36,6 +36,7 @@ fn root() -> PathBuf {
 /// errors, precision loss through JSON, and UTF-8 strings.
 struct Samples {
     state: msg::robot_state_t,
+    substates: msg::robot_substates_t,
     command: msg::robot_command_t,
     control: msg::episode_control_t,
     report: msg::episode_report_t,
@@ -61,6 +62,16 @@ fn samples() -> Samples {
             faults: -17,
             deadline_misses: 99,
             command_seq: i64::MIN + 1,
+        },
+        substates: msg::robot_substates_t {
+            utime: 1_765_000_000_050_000,
+            seq: 99,
+            iteration: 20,
+            episode: -4,
+            num_samples: 2,
+            fraction: vec![0.2, 0.8],
+            state_dim: 3,
+            state: vec![vec![0.5, -1e-300, 7.0], vec![-0.0, 1e300, -2.25]],
         },
         command: msg::robot_command_t {
             utime: i64::MAX,
@@ -124,6 +135,7 @@ fn samples() -> Samples {
 /// The peer's spec: per channel, the lcm-gen type name and every field's value.
 fn spec(s: &Samples) -> Value {
     let st = &s.state;
+    let ss = &s.substates;
     let c = &s.command;
     let e = &s.control;
     let r = &s.report;
@@ -139,6 +151,10 @@ fn spec(s: &Samples) -> Value {
             "point_velocity": st.point_velocity, "status": st.status,
             "faults": st.faults, "deadline_misses": st.deadline_misses,
             "command_seq": st.command_seq}},
+        {"channel": "INTEROP_SUBSTATES", "type": "robot_substates_t", "fields": {
+            "utime": ss.utime, "seq": ss.seq, "iteration": ss.iteration,
+            "episode": ss.episode, "num_samples": ss.num_samples, "fraction": ss.fraction,
+            "state_dim": ss.state_dim, "state": ss.state}},
         {"channel": "INTEROP_COMMAND", "type": "robot_command_t", "fields": {
             "utime": c.utime, "seq": c.seq, "iteration": c.iteration, "episode": c.episode,
             "num_joints": c.num_joints, "joint_torque": c.joint_torque, "policy": c.policy,
@@ -169,6 +185,8 @@ fn publish_all(lcm: &Lcm, s: &Samples, prefix: &str) {
     let ch = |suffix: &str| format!("{prefix}{suffix}");
     let fail = |e: mbmpc::lcm::LcmError| panic!("publish: {e}");
     lcm.publish(&ch("STATE"), &s.state).unwrap_or_else(fail);
+    lcm.publish(&ch("SUBSTATES"), &s.substates)
+        .unwrap_or_else(fail);
     lcm.publish(&ch("COMMAND"), &s.command).unwrap_or_else(fail);
     lcm.publish(&ch("EPISODE"), &s.control).unwrap_or_else(fail);
     lcm.publish(&ch("EPISODE_REPORT"), &s.report)
@@ -230,7 +248,7 @@ fn prepare_peer(s: &Samples) -> PeerFiles {
         .filter(|p| p.extension().is_some_and(|x| x == "lcm"))
         .collect();
     lcm_files.sort();
-    assert_eq!(lcm_files.len(), 6, "the six mbmpc types: {lcm_files:?}");
+    assert_eq!(lcm_files.len(), 7, "the seven mbmpc types: {lcm_files:?}");
     gen.args(&lcm_files);
     run_helper("lcm-gen", gen);
 
@@ -289,6 +307,7 @@ fn rust_publishes_python_decodes_every_type() {
     );
     for ty in [
         "robot_state_t",
+        "robot_substates_t",
         "robot_command_t",
         "episode_control_t",
         "episode_report_t",
@@ -339,6 +358,9 @@ fn python_publishes_rust_decodes_every_type() {
     let state = lcm
         .subscribe::<msg::robot_state_t>("INTEROP_STATE")
         .expect("subscribe");
+    let substates = lcm
+        .subscribe::<msg::robot_substates_t>("INTEROP_SUBSTATES")
+        .expect("subscribe");
     let command = lcm
         .subscribe::<msg::robot_command_t>("INTEROP_COMMAND")
         .expect("subscribe");
@@ -360,6 +382,7 @@ fn python_publishes_rust_decodes_every_type() {
     let mut peer = peer("publish", &url, &files);
 
     let got_state = expect_one(&mut lcm, &state, &mut peer);
+    let got_substates = expect_one(&mut lcm, &substates, &mut peer);
     let got_command = expect_one(&mut lcm, &command, &mut peer);
     let got_control = expect_one(&mut lcm, &control, &mut peer);
     let got_report = expect_one(&mut lcm, &report, &mut peer);
@@ -368,6 +391,10 @@ fn python_publishes_rust_decodes_every_type() {
     peer.kill();
     let report_peer = peer.log_report();
     assert_eq!(got_state, s.state, "robot_state_t\n{report_peer}");
+    assert_eq!(
+        got_substates, s.substates,
+        "robot_substates_t\n{report_peer}"
+    );
     assert_eq!(got_command, s.command, "robot_command_t\n{report_peer}");
     assert_eq!(got_control, s.control, "episode_control_t\n{report_peer}");
     assert_eq!(got_report, s.report, "episode_report_t\n{report_peer}");
@@ -375,6 +402,7 @@ fn python_publishes_rust_decodes_every_type() {
     assert_eq!(got_process, s.process, "process_status_t\n{report_peer}");
     for (name, dropped) in [
         ("robot_state_t", state.dropped()),
+        ("robot_substates_t", substates.dropped()),
         ("robot_command_t", command.dropped()),
         ("episode_control_t", control.dropped()),
         ("episode_report_t", report.dropped()),
@@ -390,8 +418,9 @@ fn python_publishes_rust_decodes_every_type() {
     while let Some(m) = raw.pop() {
         bytes.entry(m.channel).or_insert(m.data);
     }
-    let ours: [(&str, Vec<u8>); 6] = [
+    let ours: [(&str, Vec<u8>); 7] = [
         ("INTEROP_STATE", s.state.encode().expect("encode")),
+        ("INTEROP_SUBSTATES", s.substates.encode().expect("encode")),
         ("INTEROP_COMMAND", s.command.encode().expect("encode")),
         ("INTEROP_EPISODE", s.control.encode().expect("encode")),
         ("INTEROP_EPISODE_REPORT", s.report.encode().expect("encode")),

@@ -313,3 +313,35 @@ fn step_cost() {
         t.elapsed().as_secs_f64() * 1e3
     );
 }
+
+/// States sampled inside a period (`[model] substate_samples`) are the states of the same
+/// plant stepped with a shorter period, bit for bit, and sampling leaves the period's
+/// end where it was.
+#[test]
+fn samples_inside_a_period_are_a_finer_steppings_states_and_change_nothing() {
+    let mut coarse = config();
+    coarse.control_period = 0.08;
+    let mut a = Plant::load(&coarse).unwrap();
+    let mut b = plant();
+    a.reset(3);
+    b.reset(3);
+    assert_eq!(a.substeps(), 8);
+    let at = a.sample_substeps(3).unwrap();
+    assert_eq!(at, vec![2, 4, 6]);
+    assert_eq!(a.sample_substeps(0).unwrap(), Vec::<usize>::new());
+    let err = a.sample_substeps(8).unwrap_err().to_string();
+    assert!(
+        err.contains("model.substate_samples") && err.contains("at most 7"),
+        "{err}"
+    );
+    let u = [6.0];
+    let samples = a.step_sampled(&u, &at).unwrap();
+    assert_eq!(samples.len(), 3);
+    for s in &samples {
+        b.step(&u).unwrap();
+        assert_eq!(&state_vector(&b.observe()), s);
+    }
+    assert_ne!(samples[0], samples[2], "the cart moves within the period");
+    b.step(&u).unwrap();
+    assert_eq!(state_vector(&a.observe()), state_vector(&b.observe()));
+}

@@ -159,6 +159,57 @@ fn same_seed_same_dataset() {
     assert_eq!(strip(&ma), strip(&mb));
 }
 
+/// `[model] substate_samples`: the plant's samples inside every period reach
+/// substates.csv, one per transition under its keys, and each refit trains on them too;
+/// more samples than a period has substeps stop the run, naming the key.
+#[test]
+fn samples_inside_the_periods_are_recorded_and_trained_on() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("run");
+    let sets = [
+        "experiment.iterations=1",
+        "experiment.episodes=2",
+        "initial.episodes=3",
+        "model.substate_samples=1",
+    ];
+    run_to_end("cartpole-cem.toml", &out, &sets, Duration::from_secs(120));
+    let rows = read_csv(&out.join("dataset.csv"));
+    let subs = read_csv(&out.join("substates.csv"));
+    assert!(rows.len() > 100, "{} rows", rows.len());
+    assert_eq!(subs.len(), rows.len(), "one sample per transition");
+    for (r, s) in rows.iter().zip(&subs) {
+        assert_eq!(r[..3], s[..3], "the same iteration, episode and step");
+        assert_eq!(s[3], "0.5", "cart-pole's period has two substeps");
+        assert_eq!(s.len(), 4 + 4);
+    }
+    let logs = std::fs::read_dir(out.join("logs")).unwrap();
+    let text: String = logs
+        .filter_map(|e| std::fs::read_to_string(e.unwrap().path()).ok())
+        .collect();
+    assert!(
+        text.contains("rows from the states sampled inside the periods"),
+        "no refit used the samples:\n{text}"
+    );
+
+    let bad = dir.path().join("bad");
+    let cmd = run_cmd(
+        "cartpole-cem.toml",
+        &bad,
+        &["experiment.iterations=1", "model.substate_samples=2"],
+    );
+    let mut run = ChildGuard::spawn("run", cmd).expect("spawn mbmpc run");
+    let status = run.wait_timeout(Duration::from_secs(60));
+    assert!(
+        status.is_some_and(|s| !s.success()),
+        "the run must stop with an error"
+    );
+    let log = run.log();
+    assert!(
+        log.contains("sim") && log.contains("model.substate_samples"),
+        "{log}"
+    );
+}
+
 /// Starts a long run and waits until its three children are up and an episode ran.
 fn long_run(out: &Path) -> (ChildGuard, Vec<u32>) {
     let mut cmd = run_cmd(

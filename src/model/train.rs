@@ -72,6 +72,14 @@ pub struct TrainConfig {
     /// its own and gives its measurements, docs/insertion.md the rest). Default 1 (every
     /// row once).
     pub failed_episode_copies: usize,
+    /// States sampled inside each control period (ours): the simulator samples the state
+    /// this many times at evenly spaced physics substeps of every period and publishes
+    /// them (`robot_substates_t`), the logger writes them to `substates.csv`, and each
+    /// refit adds, for every sample, the transition that starts that far into a period
+    /// and ends one period later, its action the two commands it spans weighted by time
+    /// (`dataset::substate_rows`). The same trials give N + 1 times the rows. Default 0
+    /// (the thesis' transitions only).
+    pub substate_samples: usize,
 }
 
 impl Default for TrainConfig {
@@ -92,6 +100,7 @@ impl Default for TrainConfig {
             ensemble: 1,
             ensemble_spread: 0.0,
             failed_episode_copies: 1,
+            substate_samples: 0,
         }
     }
 }

@@ -445,6 +445,17 @@ impl Plant {
     /// - [`PlantError::Diverged`]: MuJoCo found NaN/Inf/huge values in qpos, qvel or
     ///   qacc (and reset its data), or the state is not finite; call [`Plant::reset`].
     pub fn step(&mut self, u: &[f64]) -> Result<(), PlantError> {
+        self.step_sampled(u, &[]).map(|_| ())
+    }
+
+    /// [`Plant::step`], also returning the state vector ([`state_vector`]) after each
+    /// physics substep listed in `at` (1-based, increasing, below [`Plant::substeps`]:
+    /// [`Plant::sample_substeps`]). Sampling does not change the trajectory: each sample
+    /// is an mj_forward of the state reached, which the next mj_step recomputes the same.
+    ///
+    /// # Errors
+    /// As [`Plant::step`].
+    pub fn step_sampled(&mut self, u: &[f64], at: &[usize]) -> Result<Vec<Vec<f64>>, PlantError> {
         if u.len() != self.ctrl_adr.len() {
             return Err(PlantError::ActionLength {
                 expected: self.ctrl_adr.len(),
@@ -459,7 +470,9 @@ impl Plant {
             ctrl[adr] = u[i].clamp(self.ctrl_lo[i], self.ctrl_hi[i]);
         }
         let before = self.warning_counts();
-        for _ in 0..self.substeps {
+        let mut samples = Vec::with_capacity(at.len());
+        let mut next = at.iter().peekable();
+        for substep in 1..=self.substeps {
             let t0 = self.data.time();
             self.data.step();
             let after = self.warning_counts();
@@ -478,6 +491,10 @@ impl Plant {
                     reason: "MuJoCo reset the simulation".into(),
                 });
             }
+            if next.next_if_eq(&&substep).is_some() {
+                self.data.forward();
+                samples.push(state_vector(&self.observe()));
+            }
         }
         self.data.forward();
         let finite = self.data.qpos().iter().all(|x| x.is_finite())
@@ -494,7 +511,32 @@ impl Plant {
                 reason: "non-finite state".into(),
             });
         }
-        Ok(())
+        Ok(samples)
+    }
+
+    /// The physics substeps after which a period is sampled `n` times, evenly spaced:
+    /// round(j · substeps / (n + 1)) for j = 1..n (5, 10, 15, 20 for n = 4 and 25
+    /// substeps). Their fractions of the period are these over [`Plant::substeps`].
+    ///
+    /// # Errors
+    /// [`PlantError::Config`] when `n` is not below the number of substeps.
+    pub fn sample_substeps(&self, n: usize) -> Result<Vec<usize>, PlantError> {
+        if n >= self.substeps {
+            return Err(PlantError::Config {
+                field: "model.substate_samples",
+                problem: format!(
+                    "{n} samples do not fit inside a control period of {} physics substeps \
+                     of {} (at most {})",
+                    self.substeps,
+                    self.model_path().display(),
+                    self.substeps - 1
+                ),
+            });
+        }
+        let s = self.substeps as f64;
+        Ok((1..=n)
+            .map(|j| ((j as f64) * s / (n as f64 + 1.0)).round() as usize)
+            .collect())
     }
 
     fn warning_counts(&self) -> [i32; 3] {

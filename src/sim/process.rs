@@ -12,7 +12,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result};
 
 use crate::config::{Config, StepMode};
-use crate::msg::{episode_control_t, robot_command_t, robot_state_t};
+use crate::msg::{episode_control_t, robot_command_t, robot_state_t, robot_substates_t};
 use crate::proc::{self, Heartbeat};
 use crate::seeds::{stream_seed, Stream};
 use crate::sim::plant::{Observation, Plant};
@@ -50,6 +50,12 @@ pub fn run(config: &Config) -> Result<()> {
     let resend = Duration::from_millis(config.lcm.resend_ms.max(1));
     let timeout = Duration::from_millis(config.lcm.command_timeout_ms.max(1));
     let m = plant.action_dim();
+    // The substeps after which each period is sampled (`[model] substate_samples`).
+    let at = plant.sample_substeps(config.model.substate_samples)?;
+    let fractions: Vec<f64> = at
+        .iter()
+        .map(|&d| d as f64 / plant.substeps() as f64)
+        .collect();
     let mut current: Option<Episode> = None;
     let mut stale_commands: u64 = 0;
 
@@ -134,7 +140,8 @@ pub fn run(config: &Config) -> Result<()> {
                     }
                     if let Some(cmd) = answer {
                         let u = command_torques(&cmd, m, &mut ep.faults, &mut ep.applied);
-                        let status = advance(&mut plant, ep, &u, config);
+                        let (status, samples) = advance(&mut plant, ep, &u, config, &at);
+                        publish_samples(&lcm, &ch.substates, &plant, ep, &fractions, samples)?;
                         publish(&lcm, &ch.state, config, &plant, ep, status)?;
                         if status != robot_state_t::STATUS_RUNNING {
                             current = None;
@@ -208,7 +215,8 @@ pub fn run(config: &Config) -> Result<()> {
                         if ep.next_tick < now {
                             ep.next_tick = now + period;
                         }
-                        let status = advance(&mut plant, ep, &u, config);
+                        let (status, samples) = advance(&mut plant, ep, &u, config, &at);
+                        publish_samples(&lcm, &ch.substates, &plant, ep, &fractions, samples)?;
                         publish(&lcm, &ch.state, config, &plant, ep, status)?;
                         if status != robot_state_t::STATUS_RUNNING {
                             current = None;
@@ -247,22 +255,61 @@ fn command_torques(
 }
 
 /// Steps the plant one control period; returns the status of the new state.
-fn advance(plant: &mut Plant, ep: &mut Episode, u: &[f64], config: &Config) -> i8 {
-    if let Err(e) = plant.step(u) {
-        eprintln!("sim: {e}");
-        ep.seq += 1;
-        return robot_state_t::STATUS_FAULT;
-    }
+/// With `at`, also the states sampled inside the period ([`Plant::step_sampled`]).
+fn advance(
+    plant: &mut Plant,
+    ep: &mut Episode,
+    u: &[f64],
+    config: &Config,
+    at: &[usize],
+) -> (i8, Vec<Vec<f64>>) {
+    let samples = match plant.step_sampled(u, at) {
+        Ok(samples) => samples,
+        Err(e) => {
+            eprintln!("sim: {e}");
+            ep.seq += 1;
+            return (robot_state_t::STATUS_FAULT, Vec::new());
+        }
+    };
     ep.seq += 1;
     let now = Instant::now();
     ep.sent = now;
     ep.first_sent = now;
     let x = crate::sim::plant::state_vector(&plant.observe());
-    if ep.seq >= ep.steps || config.task.terminated(&x) {
+    let status = if ep.seq >= ep.steps || config.task.terminated(&x) {
         robot_state_t::STATUS_DONE
     } else {
         robot_state_t::STATUS_RUNNING
+    };
+    (status, samples)
+}
+
+/// Publishes the states sampled inside the period that ended at `ep.seq` (nothing when
+/// there are none), before the state that ends it.
+fn publish_samples(
+    lcm: &crate::lcm::transport::Lcm,
+    channel: &str,
+    plant: &Plant,
+    ep: &Episode,
+    fractions: &[f64],
+    samples: Vec<Vec<f64>>,
+) -> Result<()> {
+    if samples.is_empty() || samples.len() != fractions.len() {
+        return Ok(());
     }
+    let msg = robot_substates_t {
+        utime: (plant.data().time() * 1e6).round() as i64,
+        seq: ep.seq,
+        iteration: ep.iteration,
+        episode: ep.episode,
+        num_samples: samples.len() as i32,
+        fraction: fractions.to_vec(),
+        state_dim: samples[0].len() as i32,
+        state: samples,
+    };
+    lcm.publish(channel, &msg)
+        .with_context(|| format!("publishing substates on {channel}"))?;
+    Ok(())
 }
 
 /// The state message of the plant's current state.
