@@ -116,6 +116,14 @@ fn keep_after_failure_killed_then_resumed_equals_uninterrupted() {
     );
 }
 
+/// The same with the states sampled inside each period recorded and trained on: the
+/// resume cuts substates.csv where it cuts dataset.csv, and the files end equal.
+#[test]
+fn substate_samples_killed_then_resumed_equals_uninterrupted() {
+    let names = killed_then_resumed(&["model.substate_samples=1"]);
+    assert_eq!(names.len(), 3, "{names:?}");
+}
+
 /// Runs the reference and the killed-then-resumed run with `extra` settings, checks that
 /// they wrote the same files, and returns the names in models/.
 fn killed_then_resumed(extra: &[&str]) -> Vec<String> {
@@ -171,6 +179,21 @@ fn killed_then_resumed(extra: &[&str]) -> Vec<String> {
     let db = std::fs::read(resumed.join("dataset.csv")).unwrap();
     assert!(da.len() > 10_000);
     assert!(da == db, "dataset.csv differs from the uninterrupted run's");
+    let sa = std::fs::read(reference.join("substates.csv")).ok();
+    let sb = std::fs::read(resumed.join("substates.csv")).ok();
+    if extra
+        .iter()
+        .any(|s| s.starts_with("model.substate_samples"))
+    {
+        assert!(
+            sa.as_ref().is_some_and(|a| a.len() > 10_000),
+            "no samples recorded"
+        );
+    }
+    assert!(
+        sa == sb,
+        "substates.csv differs from the uninterrupted run's"
+    );
     // iterations.csv: compute_ms_mean, _std, _max (5, 6, 7) and train_seconds (14) are
     // measured times.
     let ia = without(&reference.join("iterations.csv"), &[5, 6, 7, 14]);
