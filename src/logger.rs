@@ -68,6 +68,10 @@ pub struct Logger {
     held: VecDeque<(robot_state_t, Instant)>,
     /// `substates.csv`, with `[model] substate_samples` > 0.
     substates: Option<DatasetWriter>,
+    /// The report of the episode that ended last, sent again when its last state comes
+    /// again (the plant repeats it until the next episode: a lost report cannot stall
+    /// the run).
+    last_report: Option<episode_report_t>,
     /// The samples of the periods whose transitions are not written yet, by (iteration,
     /// episode, seq of the state that ends the period).
     samples: BTreeMap<(i32, i32, i64), robot_substates_t>,
@@ -106,6 +110,7 @@ impl Logger {
             held: VecDeque::new(),
             substates,
             samples: BTreeMap::new(),
+            last_report: None,
         })
     }
 
@@ -227,7 +232,12 @@ impl Logger {
         if !is_current {
             if st.seq != 0 {
                 // A late state of an episode already closed (or never opened): not used.
-                return Ok(None);
+                // The last state of the episode that ended last, repeated by the plant:
+                // its report again, in case the first was lost.
+                let again = self.last_report.as_ref().filter(|r| {
+                    (r.iteration, r.episode) == key && st.status != robot_state_t::STATUS_RUNNING
+                });
+                return Ok(again.cloned());
             }
             if self.current.is_some() {
                 report = self.finish(None)?;
@@ -347,6 +357,7 @@ impl Logger {
             duplicates: ep.duplicates,
             dropped: std::mem::take(&mut self.dropped),
         };
+        self.last_report = Some(report.clone());
         Ok(Some(report))
     }
 }
@@ -544,6 +555,32 @@ mod tests {
         assert_eq!(keys, vec![(1, 0, 0), (1, 0, 3)], "periods 0→1 and 3→4");
         assert_eq!(got[&(1, 0, 3)][0], (1.0 / 3.0, vec![40.0, 0.0, 0.0, 0.0]));
         assert_eq!(got[&(1, 0, 3)][1], (2.0 / 3.0, vec![40.5, 0.0, 0.0, 0.0]));
+    }
+
+    /// The plant repeats an episode's last state until the next episode: each repeat
+    /// brings that episode's report again (a lost report cannot stall the run), and
+    /// writes nothing; a repeated running state brings nothing.
+    #[test]
+    fn a_repeated_last_state_sends_the_report_again() {
+        let (mut log, dir) = open_log();
+        let run = robot_state_t::STATUS_RUNNING;
+        log.on_state(&state(0, run, 0.1)).unwrap();
+        log.on_command(command(0, 1.0));
+        let first = log
+            .on_state(&state(1, robot_state_t::STATUS_DONE, 0.2))
+            .unwrap()
+            .expect("report at DONE");
+        let again = log
+            .on_state(&state(1, robot_state_t::STATUS_DONE, 0.2))
+            .unwrap();
+        assert_eq!(again.as_ref(), Some(&first));
+        assert!(log.on_state(&state(1, run, 0.2)).unwrap().is_none());
+        // Another episode's last state is not this report's.
+        let mut other = state(1, robot_state_t::STATUS_DONE, 0.2);
+        other.episode = 3;
+        assert!(log.on_state(&other).unwrap().is_none());
+        let rows = crate::dataset::read_rows(&dir.path().join("dataset.csv"), 4, 1).unwrap();
+        assert_eq!(rows.len(), 1, "the repeats wrote nothing");
     }
 
     /// Without `[model] substate_samples` there is no substates.csv and samples are

@@ -10,7 +10,9 @@ use std::time::{Duration, Instant};
 
 use common::{unique_lcm_url, wait_until, ChildGuard};
 use mbmpc::lcm::transport::Lcm;
-use mbmpc::msg::{episode_control_t, episode_report_t, model_update_t, process_status_t};
+use mbmpc::msg::{
+    episode_control_t, episode_report_t, model_update_t, process_status_t, robot_state_t,
+};
 
 fn repo() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -61,16 +63,24 @@ fn wait_ready(lcm: &mut Lcm, inbox: &mbmpc::lcm::Inbox<process_status_t>, roles:
 
 /// Real-time mode with no controller: the plant keeps time, applies zero torque, and
 /// every step counts as a fault; the logger writes the zero-torque transitions.
-#[test]
-fn realtime_plant_without_controller_counts_faults() {
+/// A plant and a logger in real-time mode, with no controller, on a URL of their own:
+/// the LCM handle, the report inbox and the two processes (killed on drop).
+struct PlantAndLog {
+    lcm: Lcm,
+    reports: mbmpc::lcm::Inbox<episode_report_t>,
+    _sim: ChildGuard,
+    _log: ChildGuard,
+}
+
+fn plant_and_log(dir: &Path, extra: &[&str]) -> PlantAndLog {
     let url = unique_lcm_url();
-    let dir = tempfile::tempdir().unwrap();
-    let rt = [
+    let mut rt = vec![
         "--set",
         "lcm.mode=realtime",
         "--set",
         "lcm.command_timeout_ms=30",
     ];
+    rt.extend_from_slice(extra);
     let mut lcm = Lcm::new(Some(&url)).unwrap();
     let status = lcm
         .subscribe::<process_status_t>("MBMPC_PROCESS_STATUS")
@@ -78,29 +88,52 @@ fn realtime_plant_without_controller_counts_faults() {
     let reports = lcm
         .subscribe::<episode_report_t>("MBMPC_EPISODE_REPORT")
         .unwrap();
-    let _sim = ChildGuard::spawn("sim", role("sim", &url, &rt)).unwrap();
-    let mut log_args = rt.to_vec();
-    let out = dir.path().display().to_string();
+    let sim = ChildGuard::spawn("sim", role("sim", &url, &rt)).unwrap();
+    let mut log_args = rt.clone();
+    let out = dir.display().to_string();
     log_args.extend(["--out", out.as_str()]);
-    let _log = ChildGuard::spawn("log", role("log", &url, &log_args)).unwrap();
+    let log = ChildGuard::spawn("log", role("log", &url, &log_args)).unwrap();
     wait_ready(&mut lcm, &status, &["sim", "log"]);
+    PlantAndLog {
+        lcm,
+        reports,
+        _sim: sim,
+        _log: log,
+    }
+}
 
+impl PlantAndLog {
+    /// Starts episode `episode` of iteration 1 (PD policy, seed 5) with `steps` steps and
+    /// returns its report.
+    fn episode(&mut self, episode: i32, steps: i32) -> episode_report_t {
+        let reset = episode_control_t {
+            iteration: 1,
+            episode,
+            action: episode_control_t::ACTION_RESET,
+            policy: 2,
+            seed: 5,
+            steps,
+            ..Default::default()
+        };
+        self.lcm.publish("MBMPC_EPISODE", &reset).unwrap();
+        self.next_report()
+    }
+
+    fn next_report(&mut self) -> episode_report_t {
+        self.lcm
+            .wait_for(&self.reports, Duration::from_secs(20))
+            .unwrap()
+            .expect("an episode report")
+    }
+}
+
+#[test]
+fn realtime_plant_without_controller_counts_faults() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut p = plant_and_log(dir.path(), &[]);
     let steps = 25;
     let started = Instant::now();
-    let reset = episode_control_t {
-        iteration: 1,
-        episode: 0,
-        action: episode_control_t::ACTION_RESET,
-        policy: 2,
-        seed: 5,
-        steps,
-        ..Default::default()
-    };
-    lcm.publish("MBMPC_EPISODE", &reset).unwrap();
-    let report = lcm
-        .wait_for(&reports, Duration::from_secs(20))
-        .unwrap()
-        .expect("an episode report");
+    let report = p.episode(0, steps);
     let elapsed = started.elapsed().as_secs_f64();
     // 25 steps at 50 Hz take 0.5 s of wall clock.
     assert!(elapsed >= 0.45, "real time: {elapsed} s for {steps} steps");
@@ -120,6 +153,40 @@ fn realtime_plant_without_controller_counts_faults() {
         rows.iter().all(|r| r.u == vec![0.0]),
         "no command: zero torque"
     );
+}
+
+/// The plant publishes an episode's last state again every `resend_ms` until the next
+/// episode control, and the logger answers each repeat with the episode's report again:
+/// a lost last state or report cannot stall the run.
+#[test]
+fn the_last_state_and_its_report_come_again_until_the_next_episode() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut p = plant_and_log(dir.path(), &["--set", "lcm.resend_ms=50"]);
+    let states = p.lcm.subscribe::<robot_state_t>("MBMPC_STATE").unwrap();
+    let first = p.episode(0, 5);
+    let again = p.next_report();
+    assert_eq!(again, first);
+    p.lcm.drain().unwrap();
+    let mut done = 0;
+    while let Some(st) = states.pop() {
+        if st.status == robot_state_t::STATUS_DONE {
+            assert_eq!((st.iteration, st.episode, st.seq), (1, 0, 5));
+            done += 1;
+        }
+    }
+    assert!(done >= 2, "the last state {done} times");
+    let rows = mbmpc::dataset::read_rows(&dir.path().join("dataset.csv"), 4, 1).unwrap();
+    assert_eq!(rows.len(), 5, "the repeats wrote nothing");
+    // The next episode control ends the repeats: past the reports still queued, the
+    // next one is the new episode's.
+    let r = p.episode(1, 5);
+    let mut key = (r.iteration, r.episode);
+    let deadline = Instant::now() + Duration::from_secs(20);
+    while key == (1, 0) && Instant::now() < deadline {
+        let r = p.next_report();
+        key = (r.iteration, r.episode);
+    }
+    assert_eq!(key, (1, 1));
 }
 
 /// A whole shortened run in real-time mode: the controller keeps up at 50 Hz.

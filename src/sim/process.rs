@@ -57,6 +57,10 @@ pub fn run(config: &Config) -> Result<()> {
         .map(|&d| d as f64 / plant.substeps() as f64)
         .collect();
     let mut current: Option<Episode> = None;
+    // The episode that ended and its last state's status: that state is published again
+    // every `resend_ms` until the next episode control, so that a lost last state (or a
+    // lost report, which the logger sends again on it) cannot stall the run.
+    let mut ended: Option<(Episode, i8)> = None;
     let mut stale_commands: u64 = 0;
 
     let result = (|| -> Result<()> {
@@ -72,6 +76,7 @@ pub fn run(config: &Config) -> Result<()> {
             }
 
             while let Some(ctl) = episodes.pop() {
+                ended = None;
                 match ctl.action {
                     episode_control_t::ACTION_RESET => {
                         plant.reset(stream_seed(ctl.seed as u64, Stream::InitialState));
@@ -101,7 +106,7 @@ pub fn run(config: &Config) -> Result<()> {
                         current = Some(ep);
                     }
                     episode_control_t::ACTION_STOP => {
-                        if let Some(ep) = current.take() {
+                        if let Some(mut ep) = current.take() {
                             publish(
                                 &lcm,
                                 &ch.state,
@@ -110,6 +115,8 @@ pub fn run(config: &Config) -> Result<()> {
                                 &ep,
                                 robot_state_t::STATUS_DONE,
                             )?;
+                            ep.sent = Instant::now();
+                            ended = Some((ep, robot_state_t::STATUS_DONE));
                         }
                     }
                     episode_control_t::ACTION_SHUTDOWN => return Ok(()),
@@ -121,6 +128,12 @@ pub fn run(config: &Config) -> Result<()> {
                 // Commands for a finished episode are late answers: drop them.
                 while commands.pop().is_some() {
                     stale_commands += 1;
+                }
+                if let Some((ep, status)) = ended.as_mut() {
+                    if ep.sent.elapsed() > resend {
+                        ep.sent = Instant::now();
+                        publish(&lcm, &ch.state, config, &plant, ep, *status)?;
+                    }
                 }
                 continue;
             };
@@ -144,7 +157,7 @@ pub fn run(config: &Config) -> Result<()> {
                         publish_samples(&lcm, &ch.substates, &plant, ep, &fractions, samples)?;
                         publish(&lcm, &ch.state, config, &plant, ep, status)?;
                         if status != robot_state_t::STATUS_RUNNING {
-                            current = None;
+                            ended = current.take().map(|ep| (ep, status));
                         }
                     } else if ep.first_sent.elapsed() > timeout {
                         ep.faults += 1;
@@ -160,7 +173,7 @@ pub fn run(config: &Config) -> Result<()> {
                             ep,
                             robot_state_t::STATUS_FAULT,
                         )?;
-                        current = None;
+                        ended = current.take().map(|ep| (ep, robot_state_t::STATUS_FAULT));
                     } else if ep.sent.elapsed() > resend {
                         ep.sent = Instant::now();
                         publish(
@@ -219,7 +232,7 @@ pub fn run(config: &Config) -> Result<()> {
                         publish_samples(&lcm, &ch.substates, &plant, ep, &fractions, samples)?;
                         publish(&lcm, &ch.state, config, &plant, ep, status)?;
                         if status != robot_state_t::STATUS_RUNNING {
-                            current = None;
+                            ended = current.take().map(|ep| (ep, status));
                         }
                     }
                 }
