@@ -41,8 +41,33 @@ pub fn now_us() -> i64 {
 
 /// Opens LCM at the config's URL (or the default) for a process of the run.
 pub fn open_lcm(config: &Config) -> Result<Lcm> {
-    let url = config.lcm.url.as_deref();
-    Lcm::new(url).with_context(|| format!("opening LCM at {}", url.unwrap_or("the default URL")))
+    let url = config
+        .lcm
+        .url
+        .clone()
+        .or_else(|| std::env::var(crate::lcm::transport::URL_ENV).ok())
+        .unwrap_or_else(|| crate::lcm::transport::DEFAULT_URL.to_string());
+    let url = with_recv_buf(&url, RECEIVE_BUFFER);
+    Lcm::new(Some(&url)).with_context(|| format!("opening LCM at {url}"))
+}
+
+/// The receive buffer of every process's socket, bytes (liblcm's `recv_buf_size`, which
+/// the kernel caps at net.core.rmem_max), unless the URL sets one. Every socket on the
+/// run's port receives all of its traffic, and a process that falls behind a plant
+/// running as fast as its CPU loses what overflows: the default 208 KiB held about 50 of
+/// the insertion task's steps with `[model] substate_samples = 4`, and on two busy cores
+/// the logger lost states (a gap) or an episode's last state (a run waiting for its
+/// report), the other processes' sockets overflowed too.
+pub const RECEIVE_BUFFER: usize = 8 << 20;
+
+/// `url` with `recv_buf_size=bytes` added, unless it is not a `udpm://` URL or already
+/// sets one.
+pub fn with_recv_buf(url: &str, bytes: usize) -> String {
+    if !url.starts_with("udpm://") || url.contains("recv_buf_size=") {
+        return url.to_string();
+    }
+    let sep = if url.contains('?') { '&' } else { '?' };
+    format!("{url}{sep}recv_buf_size={bytes}")
 }
 
 /// Publishes READY at start, then a heartbeat about once a second, and EXITING or ERROR
@@ -115,4 +140,25 @@ pub fn report_errors(lcm: &Lcm, hb: &Heartbeat, result: Result<()>) -> Result<()
         Err(e) => hb.error(lcm, &format!("{e:#}")),
     }
     result
+}
+
+#[cfg(test)]
+mod tests {
+    use super::with_recv_buf;
+
+    #[test]
+    fn recv_buf_is_added_to_udpm_urls_that_do_not_set_one() {
+        let b = 1 << 20;
+        assert_eq!(
+            with_recv_buf("udpm://239.255.76.67:7667?ttl=0", b),
+            "udpm://239.255.76.67:7667?ttl=0&recv_buf_size=1048576"
+        );
+        assert_eq!(
+            with_recv_buf("udpm://239.255.76.67:7667", b),
+            "udpm://239.255.76.67:7667?recv_buf_size=1048576"
+        );
+        let set = "udpm://239.255.76.67:7667?ttl=0&recv_buf_size=4096";
+        assert_eq!(with_recv_buf(set, b), set);
+        assert_eq!(with_recv_buf("memq://", b), "memq://");
+    }
 }

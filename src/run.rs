@@ -1028,7 +1028,8 @@ pub(crate) fn with_session<T>(
     let cfg_path = dir.join("config.toml");
     proc::install_signal_handlers();
 
-    let mut lcm = Lcm::new(Some(&url))?;
+    // The run's own socket sees all of the run's traffic too (its reports among it).
+    let mut lcm = Lcm::new(Some(&proc::with_recv_buf(&url, proc::RECEIVE_BUFFER)))?;
     let ch = cfg.lcm.channels();
     let recorder = if opts.record {
         let path = free_name(dir, "traffic", "lcmlog");
