@@ -38,6 +38,16 @@ fn project_values() -> Vec<(&'static str, Vec<u8>, String)> {
         deadline_misses: 1,
         command_seq: 6,
     };
+    let subs = msg::robot_substates_t {
+        utime: 1_250_000,
+        seq: 43,
+        iteration: 2,
+        episode: -1,
+        num_samples: 2,
+        fraction: vec![0.25, 0.75],
+        state_dim: 3,
+        state: vec![vec![1.5, -2.0, 1e-12], vec![0.0, 4.25, -8.0]],
+    };
     let cmd = msg::robot_command_t {
         utime: 99,
         seq: 42,
@@ -103,6 +113,11 @@ fn project_values() -> Vec<(&'static str, Vec<u8>, String)> {
             msg::robot_state_t::TYPE_NAME,
             state.encode().expect("encode"),
             format!("{state:?}"),
+        ),
+        (
+            msg::robot_substates_t::TYPE_NAME,
+            subs.encode().expect("encode"),
+            format!("{subs:?}"),
         ),
         (
             msg::robot_command_t::TYPE_NAME,
@@ -279,5 +294,5 @@ fn java_base_hashes_match_for_lcm_spy() {
         );
         checked += 1;
     }
-    assert_eq!(checked, 6);
+    assert_eq!(checked, 7);
 }

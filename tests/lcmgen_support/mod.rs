@@ -66,6 +66,7 @@ pub fn registry() -> Vec<Entry> {
     use mbmpc::test_lcmtypes as t;
     vec![
         entry::<msg::robot_state_t>(),
+        entry::<msg::robot_substates_t>(),
         entry::<msg::robot_command_t>(),
         entry::<msg::episode_control_t>(),
         entry::<msg::episode_report_t>(),
