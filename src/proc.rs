@@ -41,14 +41,15 @@ pub fn now_us() -> i64 {
 
 /// Opens LCM at the config's URL (or the default) for a process of the run.
 pub fn open_lcm(config: &Config) -> Result<Lcm> {
-    let url = config
-        .lcm
-        .url
-        .clone()
-        .or_else(|| std::env::var(crate::lcm::transport::URL_ENV).ok())
-        .unwrap_or_else(|| crate::lcm::transport::DEFAULT_URL.to_string());
-    let url = with_recv_buf(&url, RECEIVE_BUFFER);
+    let url = lcm_url(config);
     Lcm::new(Some(&url)).with_context(|| format!("opening LCM at {url}"))
+}
+
+/// The URL a process of the run opens: the config's (or `LCM_DEFAULT_URL`, or the
+/// default), with [`RECEIVE_BUFFER`] unless it sets a receive buffer of its own.
+pub fn lcm_url(config: &Config) -> String {
+    let url = crate::lcm::transport::resolve_url(config.lcm.url.as_deref());
+    with_recv_buf(&url, RECEIVE_BUFFER)
 }
 
 /// The receive buffer of every process's socket, bytes (liblcm's `recv_buf_size`, which
@@ -62,7 +63,7 @@ pub const RECEIVE_BUFFER: usize = 8 << 20;
 
 /// `url` with `recv_buf_size=bytes` added, unless it is not a `udpm://` URL or already
 /// sets one.
-pub fn with_recv_buf(url: &str, bytes: usize) -> String {
+fn with_recv_buf(url: &str, bytes: usize) -> String {
     if !url.starts_with("udpm://") || url.contains("recv_buf_size=") {
         return url.to_string();
     }

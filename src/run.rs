@@ -1029,7 +1029,7 @@ pub(crate) fn with_session<T>(
     proc::install_signal_handlers();
 
     // The run's own socket sees all of the run's traffic too (its reports among it).
-    let mut lcm = Lcm::new(Some(&proc::with_recv_buf(&url, proc::RECEIVE_BUFFER)))?;
+    let mut lcm = Lcm::new(Some(&proc::lcm_url(cfg)))?;
     let ch = cfg.lcm.channels();
     let recorder = if opts.record {
         let path = free_name(dir, "traffic", "lcmlog");
