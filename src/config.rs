@@ -639,6 +639,17 @@ impl Config {
                     .into(),
             ));
         }
+        if self.model.distance_features.len() > 16 {
+            return Err((
+                "model.distance_features".into(),
+                "must have at most 16 features".into(),
+            ));
+        }
+        if let Err(e) =
+            crate::model::features::check(&self.model.distance_features, self.state_dim())
+        {
+            return Err(("model.distance_features".into(), e));
+        }
         if !(1..=10).contains(&self.model.failed_episode_copies) {
             return Err((
                 "model.failed_episode_copies".into(),
@@ -864,6 +875,30 @@ mod tests {
     }
 
     #[test]
+    fn distance_features_are_checked_against_the_state() {
+        let cem = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/insertion-cem.toml");
+        let key = Some("model.distance_features");
+        let good = "model.distance_features=[{indices=[14,15],target=[0.4001,0.0]}]";
+        assert_eq!(invalid_key(&cem, &[good]), None);
+        for bad in [
+            "[{indices=[31,32],target=[0.0,0.0]}]",
+            "[{indices=[14,15],target=[0.4]}]",
+            "[{indices=[],target=[]}]",
+        ] {
+            let set = format!("model.distance_features={bad}");
+            assert_eq!(invalid_key(&cem, &[&set]).as_deref(), key, "{set}");
+        }
+        let set = "model.distance_features=[{indices=[14],target=[0.4],scale=2.0}]".to_string();
+        let err = load(&cem, &[set])
+            .expect_err("a misspelt field")
+            .to_string();
+        assert!(
+            err.contains("model.distance_features") && err.contains("scale"),
+            "{err}"
+        );
+    }
+
+    #[test]
     fn every_shipped_config_loads() {
         let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
         let mut copies = std::collections::BTreeMap::new();
@@ -880,6 +915,8 @@ mod tests {
             let samples = loaded.config.model.substate_samples;
             // An option, off in every config (docs/insertion.md, twenty-fifth session).
             assert_eq!(samples, 0, "{name}: model.substate_samples");
+            let features = &loaded.config.model.distance_features;
+            assert!(features.is_empty(), "{name}: model.distance_features");
             copies.insert(name, loaded.config.model.failed_episode_copies);
         }
         assert_eq!(copies.len(), 10, "{copies:?}");

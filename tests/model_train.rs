@@ -291,3 +291,96 @@ fn warm_start_continues_from_the_given_model() {
     let (scratch, _) = train(&data, &cfg, 6).expect("scratch");
     assert_eq!(ignored.mlp, scratch.mlp);
 }
+
+/// A peg over a hole: x = [px, py, z], u = [push]; z sinks by 0.05·push only within 0.1
+/// of the axis (px, py) = (0.3, −0.2), and never elsewhere.
+fn hole_data(rows: usize, seed: u64) -> Transitions {
+    let mut rng = Pcg64Mcg::seed_from_u64(seed);
+    let mut d = Transitions::new(3, 1);
+    for _ in 0..rows {
+        let x = [
+            rng.gen_range(0.0f32..0.6),
+            rng.gen_range(-0.5f32..0.1),
+            rng.gen_range(0.0f32..1.0),
+        ];
+        let u = [rng.gen_range(0.0f32..1.0)];
+        let r = ((x[0] - 0.3).powi(2) + (x[1] + 0.2).powi(2)).sqrt();
+        let sink = if r < 0.1 { 0.05 * u[0] } else { 0.0 };
+        d.push(&x, &u, &[x[0], x[1], x[2] - sink], 1).expect("row");
+    }
+    d
+}
+
+/// `[model] distance_features`: the network also sees the distance from the axis, one
+/// ReLU of which gates the sinking. With the same epochs it fits the gate far better than
+/// from the coordinates alone; the features survive the model file, and a warm start
+/// needs the same features.
+#[test]
+fn a_distance_feature_fits_a_radial_gate() {
+    use mbmpc::model::{load, save, train_from, DistanceFeature, ModelMeta};
+    let data = hole_data(4000, 3);
+    let plain = TrainConfig {
+        epochs: 30,
+        hidden: vec![16],
+        ..TrainConfig::default()
+    };
+    let axis = vec![DistanceFeature {
+        indices: vec![0, 1],
+        target: vec![0.3, -0.2],
+    }];
+    let with = TrainConfig {
+        distance_features: axis.clone(),
+        ..plain.clone()
+    };
+    let (m_plain, r_plain) = train(&data, &plain, 4).expect("train");
+    let (m_with, r_with) = train(&data, &with, 4).expect("train");
+    assert_eq!(m_plain.mlp.input_dim(), 4);
+    assert_eq!(m_with.mlp.input_dim(), 5);
+    // The error of the predicted sinking on new rows.
+    let test = hole_data(2000, 4);
+    let z_err = |model: &mbmpc::model::DynamicsModel| {
+        let mut ws = Workspace::new();
+        let mut next = vec![0.0; test.x.len()];
+        model.step(&test.x, &test.u, test.len(), &mut next, &mut ws);
+        let sum: f32 = (0..test.len())
+            .map(|i| (next[3 * i + 2] - test.x_next[3 * i + 2]).powi(2))
+            .sum();
+        sum / test.len() as f32
+    };
+    let (ep, ew) = (z_err(&m_plain), z_err(&m_with));
+    assert!(ew < 0.5 * ep, "with the feature {ew}, without {ep}");
+    eprintln!("sinking error: {ew} with the feature, {ep} without");
+
+    let dir = tempfile::tempdir().expect("tempdir");
+    let path = dir.path().join("model.json");
+    save(&path, &m_with, &ModelMeta::new(&r_with, 1, 4, &with)).expect("save");
+    let back = load(&path).expect("load");
+    assert_eq!(back, m_with);
+    assert_eq!(back.features, axis);
+    // A file without features has no `distance_features` key at all.
+    save(&path, &m_plain, &ModelMeta::new(&r_plain, 1, 4, &plain)).expect("save");
+    let text = std::fs::read_to_string(&path).expect("read");
+    assert!(!text.contains("distance_features"), "{text}");
+
+    // Warm start: from a model with the same features it continues; from one without
+    // them it starts afresh (the result is the from-scratch one).
+    let (_, warm) = train_from(&data, &with, 5, Some(&m_with)).expect("warm");
+    let (cold, cold_r) = train_from(&data, &with, 5, None).expect("cold");
+    assert!(
+        warm.epoch_losses[0] < 0.5 * cold_r.epoch_losses[0],
+        "{warm:?}"
+    );
+    let (ignored, _) = train_from(&data, &with, 5, Some(&m_plain)).expect("ignored");
+    assert_eq!(ignored.mlp, cold.mlp);
+
+    // An index outside the state is a config error.
+    let bad = TrainConfig {
+        distance_features: vec![DistanceFeature {
+            indices: vec![3],
+            target: vec![0.0],
+        }],
+        ..plain
+    };
+    let err = train(&data, &bad, 4).expect_err("bad index");
+    assert!(err.to_string().contains("index 3"), "{err}");
+}

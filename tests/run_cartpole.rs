@@ -159,20 +159,27 @@ fn same_seed_same_dataset() {
     assert_eq!(strip(&ma), strip(&mb));
 }
 
-/// `[model] substate_samples`: the plant's samples inside every period reach
-/// substates.csv, one per transition under its keys, and each refit trains on them too;
-/// more samples than a period has substeps stop the run, naming the key.
-#[test]
-fn samples_inside_the_periods_are_recorded_and_trained_on() {
+/// One iteration of two CEM episodes after three initial ones, with one more `--set`:
+/// the temporary folder and the run directory in it.
+fn short_run(set: &str) -> (tempfile::TempDir, PathBuf) {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("run");
     let sets = [
         "experiment.iterations=1",
         "experiment.episodes=2",
         "initial.episodes=3",
-        "model.substate_samples=1",
+        set,
     ];
     run_to_end("cartpole-cem.toml", &out, &sets, Duration::from_secs(120));
+    (dir, out)
+}
+
+/// `[model] substate_samples`: the plant's samples inside every period reach
+/// substates.csv, one per transition under its keys, and each refit trains on them too;
+/// more samples than a period has substeps stop the run, naming the key.
+#[test]
+fn samples_inside_the_periods_are_recorded_and_trained_on() {
+    let (dir, out) = short_run("model.substate_samples=1");
     let rows = read_csv(&out.join("dataset.csv"));
     let subs = read_csv(&out.join("substates.csv"));
     assert!(rows.len() > 100, "{} rows", rows.len());
@@ -207,6 +214,32 @@ fn samples_inside_the_periods_are_recorded_and_trained_on() {
     assert!(
         log.contains("sim") && log.contains("model.substate_samples"),
         "{log}"
+    );
+}
+
+/// `[model] distance_features`: a run trains its models with the derived input and its
+/// controller plans over them (the run completes; every model file carries the feature
+/// and takes s + 1 + m inputs).
+#[test]
+fn distance_features_reach_the_models() {
+    let (_dir, out) = short_run("model.distance_features=[{indices=[1],target=[0.0]}]");
+    let models: Vec<PathBuf> = std::fs::read_dir(out.join("models"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "json"))
+        .collect();
+    assert!(!models.is_empty(), "no model files");
+    for path in &models {
+        let model = mbmpc::model::load(path).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(model.features.len(), 1, "{}", path.display());
+        assert_eq!(model.features[0].indices, vec![1]);
+        assert_eq!(model.mlp.input_dim(), 4 + 1 + 1, "{}", path.display());
+    }
+    let episodes = read_csv(&out.join("episodes.csv"));
+    assert_eq!(
+        episodes.iter().filter(|r| r[2] == "mpc").count(),
+        2,
+        "{episodes:?}"
     );
 }
 

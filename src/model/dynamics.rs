@@ -3,6 +3,7 @@
 //! s' = s + f(s, u) (eq. 3.6). Also the [`Dynamics`] trait the planners are generic over,
 //! so that tests can plan over analytic models.
 
+use super::features::{self, DistanceFeature};
 use super::mlp::{with_wide_vectors, Mlp, Workspace};
 use super::ModelError;
 
@@ -65,10 +66,13 @@ pub trait Dynamics: Sync {
     }
 }
 
-/// The parts of a model `x' = x + out_std · mlp(([x, u] − in_mean) / in_std) + out_mean`.
+/// The parts of a model `x' = x + out_std · mlp(([x, φ(x), u] − in_mean) / in_std) +
+/// out_mean`, φ the derived inputs (none unless `[model] distance_features`).
 #[derive(Clone, Copy, Debug)]
 pub struct MlpStep<'a> {
-    /// Normalisation of the network input [x, u].
+    /// The derived inputs φ(x), after the state in the network's input.
+    pub features: &'a [DistanceFeature],
+    /// Normalisation of the network input [x, φ(x), u].
     pub input_norm: &'a Normalizer,
     /// Normalisation of the state change the network predicts.
     pub output_norm: &'a Normalizer,
@@ -138,17 +142,20 @@ impl Normalizer {
     }
 }
 
-/// The learned model: normalise [x, u], MLP, de-normalise the predicted change, add to x.
+/// The learned model: normalise [x, φ(x), u], MLP, de-normalise the predicted change, add
+/// to x.
 #[derive(Clone, Debug, PartialEq)]
 pub struct DynamicsModel {
     pub(crate) state_dim: usize,
     pub(crate) action_dim: usize,
-    /// Normalisation of the MLP input [x, u] (dimension s + m).
+    /// Derived inputs φ(x) (`[model] distance_features`), F of them; none by default.
+    pub features: Vec<DistanceFeature>,
+    /// Normalisation of the MLP input [x, φ(x), u] (dimension s + F + m).
     pub input_norm: Normalizer,
     /// Normalisation of the state change x' − x that the MLP is trained on (dimension s);
     /// the identity when output normalisation is off.
     pub output_norm: Normalizer,
-    /// The network: s + m inputs, s outputs.
+    /// The network: s + F + m inputs, s outputs.
     pub mlp: Mlp,
 }
 
@@ -161,15 +168,40 @@ impl DynamicsModel {
         output_norm: Normalizer,
         mlp: Mlp,
     ) -> Result<DynamicsModel, ModelError> {
+        DynamicsModel::with_features(
+            state_dim,
+            action_dim,
+            Vec::new(),
+            input_norm,
+            output_norm,
+            mlp,
+        )
+    }
+
+    /// [`DynamicsModel::new`] with derived inputs: the network takes [x, φ(x), u].
+    pub fn with_features(
+        state_dim: usize,
+        action_dim: usize,
+        features: Vec<DistanceFeature>,
+        input_norm: Normalizer,
+        output_norm: Normalizer,
+        mlp: Mlp,
+    ) -> Result<DynamicsModel, ModelError> {
         let model = DynamicsModel {
             state_dim,
             action_dim,
+            features,
             input_norm,
             output_norm,
             mlp,
         };
         model.check_consistent()?;
         Ok(model)
+    }
+
+    /// The network's input width: s + F + m.
+    pub fn input_dim(&self) -> usize {
+        self.state_dim + self.features.len() + self.action_dim
     }
 
     /// State dimension s.
@@ -217,16 +249,20 @@ impl DynamicsModel {
                 ));
             }
         }
-        if self.mlp.input_dim() != s + m || self.mlp.output_dim() != s {
+        if let Err(e) = features::check(&self.features, s) {
+            return bad(e);
+        }
+        let d_in = self.input_dim();
+        if self.mlp.input_dim() != d_in || self.mlp.output_dim() != s {
             return bad(format!(
-                "network is {}→{} but state/action dims {s}/{m} need {}→{s}",
+                "network is {}→{} but state/action dims {s}/{m} and {} features need {d_in}→{s}",
                 self.mlp.input_dim(),
                 self.mlp.output_dim(),
-                s + m
+                self.features.len(),
             ));
         }
         for (name, norm, dim) in [
-            ("input", &self.input_norm, s + m),
+            ("input", &self.input_norm, d_in),
             ("output", &self.output_norm, s),
         ] {
             if norm.mean.len() != dim || norm.std.len() != dim {
@@ -263,10 +299,17 @@ impl DynamicsModel {
         self.check_consistent()
     }
 
-    /// Fills the network input for n rows: ([x, u] − mean) / std.
+    /// Fills the network input for n rows: ([x, φ(x), u] − mean) / std.
     #[inline(always)]
     fn fill_input(&self, xs: &[f32], us: &[f32], n: usize, ws: &mut Workspace) {
-        let (s, m) = (self.state_dim, self.action_dim);
+        let (s, m) = (self.state_dim + self.features.len(), self.action_dim);
+        let mut aug = std::mem::take(&mut ws.scratch3);
+        let xs = if self.features.is_empty() {
+            xs
+        } else {
+            features::augment(&self.features, xs, self.state_dim, n, &mut aug);
+            &aug[..]
+        };
         // Multiplying by 1/std (computed once per call) instead of dividing every value.
         let mut inv_std = std::mem::take(&mut ws.scratch2);
         inv_std.clear();
@@ -291,6 +334,7 @@ impl DynamicsModel {
             }
         }
         ws.scratch2 = inv_std;
+        ws.scratch3 = aug;
     }
 
     /// Predicted next states x' = x + f(x, u) (eq. 3.6) for n rows, into `out_next`
@@ -372,6 +416,7 @@ impl Dynamics for DynamicsModel {
 
     fn mlp_step(&self) -> Option<MlpStep<'_>> {
         Some(MlpStep {
+            features: &self.features,
             input_norm: &self.input_norm,
             output_norm: &self.output_norm,
             mlp: &self.mlp,
@@ -380,7 +425,7 @@ impl Dynamics for DynamicsModel {
 
     fn vjp(
         &self,
-        _xs: &[f32],
+        xs: &[f32],
         _us: &[f32],
         n: usize,
         g_next: &[f32],
@@ -399,13 +444,23 @@ impl Dynamics for DynamicsModel {
         ws.scratch = g_out;
         let gin = self.mlp.grad_input(ws);
         let std = &self.input_norm.std;
+        let f = self.features.len();
+        let d_in = s + f + m;
+        let mut g_phi = vec![0f32; f];
         for i in 0..n {
-            let row = &gin[i * (s + m)..(i + 1) * (s + m)];
+            let row = &gin[i * d_in..(i + 1) * d_in];
             for j in 0..s {
                 gx[i * s + j] = g_next[i * s + j] + row[j] / std[j];
             }
+            if f > 0 {
+                for (k, g) in g_phi.iter_mut().enumerate() {
+                    *g = row[s + k] / std[s + k];
+                }
+                let x = &xs[i * s..(i + 1) * s];
+                features::add_grad(&self.features, x, &g_phi, &mut gx[i * s..(i + 1) * s]);
+            }
             for j in 0..m {
-                gu[i * m + j] = row[s + j] / std[s + j];
+                gu[i * m + j] = row[s + f + j] / std[s + f + j];
             }
         }
     }

@@ -11,6 +11,7 @@ use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
 use super::dynamics::{DynamicsModel, Normalizer};
+use super::features::DistanceFeature;
 use super::mlp::{Layer, Mlp};
 use super::train::{TrainConfig, TrainReport};
 use super::ModelError;
@@ -93,6 +94,10 @@ struct ModelFile {
     equation: String,
     hidden: Vec<usize>,
     activation: String,
+    /// Derived inputs φ(x) after the state in the network's input, `[x, φ(x), u]`
+    /// (absent when there are none).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    distance_features: Vec<DistanceFeature>,
     input_norm: NormFile,
     output_norm: NormFile,
     layers: Vec<LayerFile>,
@@ -114,6 +119,7 @@ pub fn save(path: &Path, model: &DynamicsModel, meta: &ModelMeta) -> Result<(), 
         equation: EQUATION.to_string(),
         hidden: model.hidden(),
         activation: "relu".to_string(),
+        distance_features: model.features.clone(),
         input_norm: NormFile {
             mean: model.input_norm.mean.clone(),
             std: model.input_norm.std.clone(),
@@ -230,9 +236,10 @@ pub fn load_with_meta(path: &Path) -> Result<(DynamicsModel, ModelMeta), ModelEr
             })
             .collect(),
     };
-    let model = DynamicsModel::new(
+    let model = DynamicsModel::with_features(
         file.state_dim,
         file.action_dim,
+        file.distance_features,
         Normalizer {
             mean: file.input_norm.mean,
             std: file.input_norm.std,

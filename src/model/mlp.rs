@@ -64,6 +64,8 @@ pub struct Workspace {
     pub(crate) scratch: Vec<f32>,
     /// Second free scratch for callers (e.g. reciprocal standard deviations).
     pub(crate) scratch2: Vec<f32>,
+    /// Third free scratch for callers (e.g. the state rows joined with derived inputs).
+    pub(crate) scratch3: Vec<f32>,
     /// Row count of the last forward pass.
     pub(crate) rows: usize,
 }

@@ -5,12 +5,14 @@
 pub mod adam;
 pub mod data;
 pub mod dynamics;
+pub mod features;
 pub mod file;
 pub mod mlp;
 pub mod train;
 
 pub use data::{DataError, Transitions};
 pub use dynamics::{Dynamics, DynamicsModel, Ensemble, MlpStep, Normalizer};
+pub use features::DistanceFeature;
 pub use file::{file_sha256, load, load_ensemble, load_with_meta, member_path, save, ModelMeta};
 pub use mlp::{vector_kernels, Mlp, WeightInit, Workspace};
 pub use train::{renormalize, train, train_from, TrainConfig, TrainError, TrainReport};

@@ -13,6 +13,7 @@ use thiserror::Error;
 use super::adam::Adam;
 use super::data::Transitions;
 use super::dynamics::{DynamicsModel, Normalizer};
+use super::features::{self, DistanceFeature};
 use super::mlp::{Mlp, WeightInit, Workspace};
 
 /// Training hyperparameters (thesis 3.3, 4.3.1, 4.4.1). Defaults are the cart-pole ones.
@@ -80,6 +81,11 @@ pub struct TrainConfig {
     /// (`dataset::substate_rows`). The same trials give N + 1 times the rows. Default 0
     /// (the thesis' transitions only).
     pub substate_samples: usize,
+    /// Derived inputs of the network (ours): each the distance of some state components
+    /// from a target ([`DistanceFeature`]), fed after the state, `[x, φ(x), u]`. Default
+    /// none (the thesis' `[x, u]`); left out of the model file's metadata when empty.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub distance_features: Vec<DistanceFeature>,
 }
 
 impl Default for TrainConfig {
@@ -101,6 +107,7 @@ impl Default for TrainConfig {
             ensemble_spread: 0.0,
             failed_episode_copies: 1,
             substate_samples: 0,
+            distance_features: Vec::new(),
         }
     }
 }
@@ -310,7 +317,18 @@ pub fn train_from(
         });
     }
     let (s, m) = (data.state_dim, data.action_dim);
-    let d_in = s + m;
+    let feats = &cfg.distance_features;
+    features::check(feats, s).map_err(|e| TrainError::Config(format!("distance_features: {e}")))?;
+    let sf = s + feats.len();
+    let d_in = sf + m;
+    // [x, φ(x)] of every row (x itself without features).
+    let mut aug = Vec::new();
+    let xa: &[f32] = if feats.is_empty() {
+        &data.x
+    } else {
+        features::augment(feats, &data.x, s, n, &mut aug);
+        &aug
+    };
 
     let mut rng = Pcg64Mcg::seed_from_u64(seed);
     let mut order: Vec<usize> = (0..n).collect();
@@ -325,7 +343,7 @@ pub fn train_from(
     let mut inputs = Vec::with_capacity(train_rows.len() * d_in);
     let mut deltas = Vec::with_capacity(train_rows.len() * s);
     for &i in &train_rows {
-        inputs.extend_from_slice(&data.x[i * s..(i + 1) * s]);
+        inputs.extend_from_slice(&xa[i * sf..(i + 1) * sf]);
         inputs.extend_from_slice(&data.u[i * m..(i + 1) * m]);
         for j in 0..s {
             deltas.push(data.x_next[i * s + j] - data.x[i * s + j]);
@@ -343,10 +361,10 @@ pub fn train_from(
     let mut z_out = vec![0.0f32; n * s];
     for i in 0..n {
         for j in 0..d_in {
-            let v = if j < s {
-                data.x[i * s + j]
+            let v = if j < sf {
+                xa[i * sf + j]
             } else {
-                data.u[i * m + j - s]
+                data.u[i * m + j - sf]
             };
             z_in[i * d_in + j] = (v - input_norm.mean[j]) / input_norm.std[j];
         }
@@ -363,6 +381,7 @@ pub fn train_from(
     if let Some(old) = init {
         let fits = old.state_dim == s
             && old.action_dim == m
+            && old.features == *feats
             && old.mlp.sizes() == sizes
             && old.input_norm.dim() == d_in
             && old.output_norm.dim() == s;
@@ -417,6 +436,7 @@ pub fn train_from(
     let model = DynamicsModel {
         state_dim: s,
         action_dim: m,
+        features: feats.clone(),
         input_norm,
         output_norm,
         mlp,

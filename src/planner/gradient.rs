@@ -32,6 +32,8 @@ pub struct GradientDescent {
     hidden: Vec<Vec<Vec<f32>>>,
     ws: Vec<Workspace>,
     join: Vec<f32>,
+    /// The state joined with the model's derived inputs (for `Folded::step_rows`).
+    aug: Vec<f32>,
     vjp: VjpScratch,
     lambda: Vec<f32>,
     gx: Vec<f32>,
@@ -113,6 +115,7 @@ impl GradientDescent {
             hidden: vec![Vec::new(); horizon],
             ws: (0..horizon).map(|_| Workspace::new()).collect(),
             join: Vec::new(),
+            aug: Vec::new(),
             vjp: VjpScratch::default(),
             lambda: Vec::new(),
             gx: Vec::new(),
@@ -258,9 +261,15 @@ impl GradientDescent {
             let u = &us[t * m..(t + 1) * m];
             let (x, x_next) = (&done[t * s..], &mut rest[..s]);
             match model {
-                Member::Folded(f) => {
-                    f.step_rows(x, u, 1, x_next, &mut self.hidden[t], &mut self.join)
-                }
+                Member::Folded(f) => f.step_rows(
+                    x,
+                    u,
+                    1,
+                    x_next,
+                    &mut self.hidden[t],
+                    &mut self.join,
+                    &mut self.aug,
+                ),
                 Member::Generic(model) => model.step(x, u, 1, x_next, &mut self.ws[t]),
             }
             cost.stage_batch(&rest[..s], u, 1, &mut self.stage);
@@ -321,6 +330,7 @@ impl GradientDescent {
             let x = &self.xs[t * s..(t + 1) * s];
             match model {
                 Member::Folded(f) => f.vjp(
+                    x,
                     &self.hidden[t],
                     &self.lambda,
                     &mut self.gx,

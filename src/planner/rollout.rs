@@ -12,6 +12,7 @@
 
 use super::Dynamics;
 use crate::cost::Cost;
+use crate::model::features::{self, DistanceFeature};
 use crate::model::mlp::{
     dense_fused, row_times_rows, with_wide_vectors, FusedInput, Layer, ROW_LANES,
 };
@@ -23,6 +24,9 @@ use crate::model::{MlpStep, Workspace};
 pub(crate) struct Folded {
     layers: Vec<Layer>,
     state_dim: usize,
+    /// The model's derived inputs φ(x), read after the state: the first layer takes
+    /// `[x, φ(x)]` as its first part and u as its second.
+    features: Vec<DistanceFeature>,
     /// Sums of the folded first-layer bias, in f64.
     bias_acc: Vec<f64>,
     /// Each layer's weights transposed, for [`Folded::vjp`] (see [`Folded::load_with`]).
@@ -129,6 +133,9 @@ impl Folded {
             return false;
         }
         self.state_dim = state_dim;
+        if self.features != step.features {
+            self.features = step.features.to_vec();
+        }
         self.layers.truncate(n_layers);
         for (l, layer) in src.iter().enumerate() {
             if let Some(dst) = self.layers.get_mut(l) {
@@ -188,6 +195,8 @@ pub(crate) struct Scratch {
     hidden: Vec<Vec<f32>>,
     /// The joined input row of the `sgemm` path.
     join: Vec<f32>,
+    /// The state rows joined with the model's derived inputs, `[x, φ(x)]`.
+    aug: Vec<f32>,
     stage: Vec<f32>,
     /// One ensemble member's costs.
     member: Vec<f32>,
@@ -315,13 +324,16 @@ impl Folded {
             x_next,
             hidden,
             join,
+            aug,
             ..
         } = sc;
-        self.step_rows(&xs[..n * s], us, n, &mut x_next[..n * s], hidden, join);
+        self.step_rows(&xs[..n * s], us, n, &mut x_next[..n * s], hidden, join, aug);
     }
 
     /// `x_next = x + f(x, u)` for n rows, the hidden activations left in `hidden` (one
-    /// buffer per hidden layer, n × width) for [`Folded::vjp`].
+    /// buffer per hidden layer, n × width) for [`Folded::vjp`]; `aug` holds `[x, φ(x)]`
+    /// when the model has derived inputs.
+    #[allow(clippy::too_many_arguments)]
     pub(crate) fn step_rows(
         &self,
         xs: &[f32],
@@ -330,8 +342,15 @@ impl Folded {
         x_next: &mut [f32],
         hidden: &mut Vec<Vec<f32>>,
         join: &mut Vec<f32>,
+        aug: &mut Vec<f32>,
     ) {
         let s = self.state_dim;
+        let (first, k_first): (&[f32], usize) = if self.features.is_empty() {
+            (xs, s)
+        } else {
+            features::augment(&self.features, xs, s, n, aug);
+            (&aug[..], s + self.features.len())
+        };
         let n_layers = self.layers.len();
         if hidden.len() < n_layers - 1 {
             hidden.resize(n_layers - 1, Vec::new());
@@ -341,11 +360,11 @@ impl Folded {
             let (before, after) = hidden.split_at_mut(l);
             let input = FusedInput {
                 a: if l == 0 {
-                    xs
+                    first
                 } else {
                     &before[l - 1][..n * layer.inputs]
                 },
-                k1: if l == 0 { s } else { layer.inputs },
+                k1: if l == 0 { k_first } else { layer.inputs },
                 a2: if l == 0 { us } else { &[] },
                 residual: if last { xs } else { &[] },
                 relu: !last,
@@ -362,13 +381,14 @@ impl Folded {
     }
 
     /// The vector-Jacobian product of the step last computed by [`Folded::step_rows`]
-    /// into `hidden` (one row): given `g_next` = dL/dx', writes dL/dx into `gx` and dL/du
-    /// into `gu`. Backwards through the layers as `δ_{l−1} = (δ_l · W_lᵀ) ⊙ [h_{l−1} > 0]`
+    /// into `hidden` (one row, the state `x`): given `g_next` = dL/dx', writes dL/dx into
+    /// `gx` and dL/du into `gu`. Backwards through the layers as `δ_{l−1} = (δ_l · W_lᵀ) ⊙ [h_{l−1} > 0]`
     /// with the transposed weights of [`Folded::load_with`] (rows contiguous, so each
     /// product is a sum of scaled rows), and `dL/dx = g_next + δ_in[..s]` for the
     /// residual.
     pub(crate) fn vjp(
         &self,
+        x: &[f32],
         hidden: &[Vec<f32>],
         g_next: &[f32],
         gx: &mut [f32],
@@ -400,7 +420,11 @@ impl Folded {
         for ((g, n), d) in gx.iter_mut().zip(g_next).zip(&sc.delta[..s]) {
             *g = n + d;
         }
-        gu.copy_from_slice(&sc.delta[s..s + gu.len()]);
+        let f = self.features.len();
+        if f > 0 {
+            features::add_grad(&self.features, x, &sc.delta[s..s + f], gx);
+        }
+        gu.copy_from_slice(&sc.delta[s + f..s + f + gu.len()]);
     }
 
     /// Keeps each layer's weights transposed, `outputs × inputs` with rows padded (with
@@ -437,7 +461,7 @@ pub(crate) struct VjpScratch {
 mod tests {
     use super::*;
     use crate::cost::CostConfig;
-    use crate::model::{DynamicsModel, Ensemble, Mlp, Normalizer, WeightInit};
+    use crate::model::{DistanceFeature, DynamicsModel, Ensemble, Mlp, Normalizer, WeightInit};
     use rand::{Rng, SeedableRng};
     use rand_pcg::Pcg64Mcg;
 
@@ -515,9 +539,10 @@ mod tests {
             };
             let f = &set.nets[0];
             let (mut hidden, mut join, mut sc) = (Vec::new(), Vec::new(), VjpScratch::default());
+            let mut aug = Vec::new();
             let (mut next, mut gx, mut gu) = (vec![0.0; s], vec![0.0; s], vec![0.0; m]);
-            f.step_rows(&x, &u, 1, &mut next, &mut hidden, &mut join);
-            f.vjp(&hidden, &g, &mut gx, &mut gu, &mut sc);
+            f.step_rows(&x, &u, 1, &mut next, &mut hidden, &mut join, &mut aug);
+            f.vjp(&x, &hidden, &g, &mut gx, &mut gu, &mut sc);
             for (got, want) in [(&next, &want_next), (&gx, &want_gx), (&gu, &want_gu)] {
                 for (a, b) in got.iter().zip(want.iter()) {
                     assert!(
@@ -526,6 +551,109 @@ mod tests {
                     );
                 }
             }
+        }
+    }
+
+    /// A model with two derived inputs (distances of state components from targets):
+    /// the folded rollout and its vector-Jacobian product agree with the model's own.
+    #[test]
+    fn derived_inputs_fold_like_the_model() {
+        let mut rng = Pcg64Mcg::seed_from_u64(11);
+        let (s, m) = (32, 7);
+        let feats = vec![
+            DistanceFeature {
+                indices: vec![14, 15],
+                target: vec![0.3, -0.2],
+            },
+            DistanceFeature {
+                indices: vec![20, 21, 3],
+                target: vec![0.1, 0.0, 0.5],
+            },
+        ];
+        let d_in = s + feats.len() + m;
+        let mlp = Mlp::init(&[d_in, 64, s], WeightInit::GlorotUniform, &mut rng);
+        let norm = |dim: usize, rng: &mut Pcg64Mcg, sd: f32| Normalizer {
+            mean: (0..dim).map(|_| rng.gen_range(-0.5..0.5)).collect(),
+            std: (0..dim).map(|_| sd * rng.gen_range(0.5..2.0)).collect(),
+        };
+        let (input, output) = (norm(d_in, &mut rng, 1.0), norm(s, &mut rng, 0.05));
+        let dyn_model =
+            DynamicsModel::with_features(s, m, feats, input, output, mlp).expect("model");
+        assert!(DynamicsModel::new(
+            s,
+            m,
+            dyn_model.input_norm.clone(),
+            dyn_model.output_norm.clone(),
+            dyn_model.mlp.clone()
+        )
+        .is_err());
+        let cfg: CostConfig =
+            toml::from_str("[[terms]]\nkind = \"state_quadratic\"\nindices = [14, 15, 31]\n")
+                .expect("cost");
+        let cost = Cost::new(&cfg, s, m).expect("cost");
+        let (n, h) = (17, 3);
+        let x0: Vec<f32> = (0..s).map(|_| rng.gen_range(-1.0..1.0)).collect();
+        let seqs: Vec<f32> = (0..h * n * m).map(|_| rng.gen_range(-1.0..1.0)).collect();
+        let mut folded = FoldedSet::default();
+        let fast = folded.load(&dyn_model);
+        assert!(matches!(fast, StepModel::Folded(_)));
+        let (mut got, mut want) = (vec![0.0; n], vec![0.0; n]);
+        let mut sc = Scratch::default();
+        fast.costs(&cost, &x0, &seqs, n, h, m, &mut got, &mut sc);
+        StepModel::Generic(&dyn_model).costs(&cost, &x0, &seqs, n, h, m, &mut want, &mut sc);
+        for (g, w) in got.iter().zip(&want) {
+            assert!((g - w).abs() <= 1e-4 * w.abs().max(1.0), "{g} vs {w}");
+        }
+        // The features are read: zeroing their rows of the first layer's weights changes
+        // the prediction.
+        let mut blind = dyn_model.clone();
+        let c = blind.mlp.layers[0].outputs;
+        blind.mlp.layers[0].weights[s * c..(s + 2) * c].fill(0.0);
+        let mut ws = Workspace::new();
+        let (mut a, mut b) = (vec![0.0; s], vec![0.0; s]);
+        let u = &seqs[..m];
+        dyn_model.step(&x0, u, 1, &mut a, &mut ws);
+        blind.step(&x0, u, 1, &mut b, &mut ws);
+        assert!(a.iter().zip(&b).any(|(p, q)| (p - q).abs() > 1e-3), "{a:?}");
+        // The gradient: folded against the model's, and the model's against finite
+        // differences through the features.
+        let g: Vec<f32> = (0..s).map(|_| rng.gen_range(-1.0..1.0)).collect();
+        let (mut want_gx, mut want_gu) = (vec![0.0; s], vec![0.0; m]);
+        dyn_model.step(&x0, u, 1, &mut a, &mut ws);
+        dyn_model.vjp(&x0, u, 1, &g, &mut want_gx, &mut want_gu, &mut ws);
+        let mut folded = FoldedSet::default();
+        let StepModel::Folded(set) = folded.load_with(&dyn_model, true) else {
+            panic!("not folded");
+        };
+        let (mut hidden, mut join, mut aug, mut vsc) =
+            (Vec::new(), Vec::new(), Vec::new(), VjpScratch::default());
+        let (mut next, mut gx, mut gu) = (vec![0.0; s], vec![0.0; s], vec![0.0; m]);
+        set.nets[0].step_rows(&x0, u, 1, &mut next, &mut hidden, &mut join, &mut aug);
+        set.nets[0].vjp(&x0, &hidden, &g, &mut gx, &mut gu, &mut vsc);
+        for (got, want) in [(&gx, &want_gx), (&gu, &want_gu)] {
+            for (p, q) in got.iter().zip(want.iter()) {
+                assert!((p - q).abs() <= 1e-4 * q.abs().max(1.0), "{p} vs {q}");
+            }
+        }
+        let mut dot = |x: &[f32]| {
+            let mut out = vec![0.0; s];
+            dyn_model.step(x, u, 1, &mut out, &mut ws);
+            out.iter()
+                .zip(&g)
+                .map(|(o, g)| f64::from(o * g))
+                .sum::<f64>()
+        };
+        for j in [3, 14, 15, 20, 21] {
+            let hstep = 1e-2;
+            let (mut p, mut q) = (x0.clone(), x0.clone());
+            p[j] += hstep;
+            q[j] -= hstep;
+            let fd = (dot(&p) - dot(&q)) / (2.0 * f64::from(hstep));
+            let an = f64::from(want_gx[j]);
+            assert!(
+                (an - fd).abs() <= 2e-2 * fd.abs().max(1.0),
+                "x[{j}]: {an} vs {fd}"
+            );
         }
     }
 
