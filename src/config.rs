@@ -884,6 +884,7 @@ mod tests {
             "[{indices=[31,32],target=[0.0,0.0]}]",
             "[{indices=[14,15],target=[0.4]}]",
             "[{indices=[],target=[]}]",
+            "[{indices=[14,15],target=[0.4,0.0],radius=-0.01}]",
         ] {
             let set = format!("model.distance_features={bad}");
             assert_eq!(invalid_key(&cem, &[&set]).as_deref(), key, "{set}");

@@ -327,6 +327,7 @@ fn a_distance_feature_fits_a_radial_gate() {
     let axis = vec![DistanceFeature {
         indices: vec![0, 1],
         target: vec![0.3, -0.2],
+        radius: None,
     }];
     let with = TrainConfig {
         distance_features: axis.clone(),
@@ -378,6 +379,7 @@ fn a_distance_feature_fits_a_radial_gate() {
         distance_features: vec![DistanceFeature {
             indices: vec![3],
             target: vec![0.0],
+            radius: None,
         }],
         ..plain
     };

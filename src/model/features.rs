@@ -20,12 +20,23 @@ pub struct DistanceFeature {
     pub indices: Vec<usize>,
     /// One target value per index.
     pub target: Vec<f32>,
+    /// When given, φ is clipped to at most this distance (constant, gradient 0, beyond
+    /// it), so that the feature only tells apart states near the target.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub radius: Option<f32>,
 }
 
 impl DistanceFeature {
     /// `φ(x)` for one state row.
     #[inline]
     pub fn value(&self, x: &[f32]) -> f32 {
+        let d = self.distance(x);
+        self.radius.map_or(d, |r| d.min(r))
+    }
+
+    /// The smoothed distance before the clip.
+    #[inline]
+    fn distance(&self, x: &[f32]) -> f32 {
         let mut sq = SMOOTH * SMOOTH;
         for (&i, t) in self.indices.iter().zip(&self.target) {
             let d = x[i] - t;
@@ -56,6 +67,9 @@ pub fn check(features: &[DistanceFeature], state_dim: usize) -> Result<(), Strin
         if !feat.target.iter().all(|t| t.is_finite()) {
             return Err(format!("feature {f} has a non-finite target"));
         }
+        if feat.radius.is_some_and(|r| !(r.is_finite() && r > 0.0)) {
+            return Err(format!("feature {f}: radius must be finite and above 0"));
+        }
     }
     Ok(())
 }
@@ -76,7 +90,11 @@ pub fn augment(features: &[DistanceFeature], xs: &[f32], s: usize, n: usize, out
 /// Adds `Σ_f g_φ[f] · ∂φ_f/∂x` to `gx` for one state row `x`.
 pub fn add_grad(features: &[DistanceFeature], x: &[f32], g_phi: &[f32], gx: &mut [f32]) {
     for (feat, g) in features.iter().zip(g_phi) {
-        let scale = g / feat.value(x);
+        let d = feat.distance(x);
+        if feat.radius.is_some_and(|r| d > r) {
+            continue;
+        }
+        let scale = g / d;
         for (&i, t) in feat.indices.iter().zip(&feat.target) {
             gx[i] += scale * (x[i] - t);
         }
@@ -91,6 +109,7 @@ mod tests {
         DistanceFeature {
             indices: vec![0, 2],
             target: vec![0.4, -0.1],
+            radius: None,
         }
     }
 
@@ -146,7 +165,29 @@ mod tests {
         let f = DistanceFeature {
             indices: vec![],
             target: vec![],
+            radius: None,
         };
         assert!(check(&[f], 3).unwrap_err().contains("no indices"));
+        let f = DistanceFeature {
+            radius: Some(0.0),
+            ..axis()
+        };
+        assert!(check(&[f], 3).unwrap_err().contains("radius"));
+    }
+
+    #[test]
+    fn a_radius_clips_the_value_and_its_gradient() {
+        let f = DistanceFeature {
+            radius: Some(0.03),
+            ..axis()
+        };
+        let (near, far) = ([0.41, 0.0, -0.1], [0.5, 0.0, -0.1]);
+        assert!((f.value(&near) - axis().value(&near)).abs() < 1e-9);
+        assert_eq!(f.value(&far), 0.03);
+        let mut gx = [0.0f32; 3];
+        add_grad(std::slice::from_ref(&f), &far, &[1.0], &mut gx);
+        assert_eq!(gx, [0.0; 3]);
+        add_grad(std::slice::from_ref(&f), &near, &[1.0], &mut gx);
+        assert!(gx[0] > 0.9, "{gx:?}");
     }
 }

@@ -564,10 +564,12 @@ mod tests {
             DistanceFeature {
                 indices: vec![14, 15],
                 target: vec![0.3, -0.2],
+                radius: None,
             },
             DistanceFeature {
                 indices: vec![20, 21, 3],
                 target: vec![0.1, 0.0, 0.5],
+                radius: Some(1.2),
             },
         ];
         let d_in = s + feats.len() + m;
