@@ -645,6 +645,16 @@ impl Config {
                 "must have at most 16 features".into(),
             ));
         }
+        if self
+            .model
+            .feature_members
+            .is_some_and(|k| k > self.model.ensemble)
+        {
+            return Err((
+                "model.feature_members".into(),
+                "must be at most model.ensemble".into(),
+            ));
+        }
         if let Err(e) =
             crate::model::features::check(&self.model.distance_features, self.state_dim())
         {
@@ -889,6 +899,11 @@ mod tests {
             let set = format!("model.distance_features={bad}");
             assert_eq!(invalid_key(&cem, &[&set]).as_deref(), key, "{set}");
         }
+        assert_eq!(invalid_key(&cem, &[good, "model.feature_members=3"]), None);
+        assert_eq!(
+            invalid_key(&cem, &[good, "model.feature_members=6"]).as_deref(),
+            Some("model.feature_members")
+        );
         let set = "model.distance_features=[{indices=[14],target=[0.4],scale=2.0}]".to_string();
         let err = load(&cem, &[set])
             .expect_err("a misspelt field")

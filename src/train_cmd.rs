@@ -7,7 +7,7 @@ use anyhow::{Context, Result};
 
 use crate::config::{Config, Refit};
 use crate::dataset;
-use crate::model::train::{train_from, TrainReport};
+use crate::model::train::{train_from, TrainConfig, TrainReport};
 use crate::msg::model_update_t;
 use crate::seeds::{episode_seed, stream_seed, Stream};
 
@@ -101,7 +101,18 @@ pub fn train_to_file(
             _ => None,
         };
         let member_seed = member_seed(seed, i);
-        let (model, report) = train_from(&t, &train_cfg, member_seed, init.as_ref())
+        let member_cfg;
+        let cfg = match config.model.feature_members {
+            Some(k) if i >= k && !train_cfg.distance_features.is_empty() => {
+                member_cfg = TrainConfig {
+                    distance_features: Vec::new(),
+                    ..train_cfg.clone()
+                };
+                &member_cfg
+            }
+            _ => &train_cfg,
+        };
+        let (model, report) = train_from(&t, cfg, member_seed, init.as_ref())
             .with_context(|| format!("training on {}", data.display()))?;
         let meta = crate::model::ModelMeta::new(&report, iteration, member_seed, &config.model);
         let path = crate::model::member_path(out, i);

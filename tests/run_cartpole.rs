@@ -159,17 +159,17 @@ fn same_seed_same_dataset() {
     assert_eq!(strip(&ma), strip(&mb));
 }
 
-/// One iteration of two CEM episodes after three initial ones, with one more `--set`:
-/// the temporary folder and the run directory in it.
-fn short_run(set: &str) -> (tempfile::TempDir, PathBuf) {
+/// One iteration of two CEM episodes after three initial ones, with more `--set`s: the
+/// temporary folder and the run directory in it.
+fn short_run(more: &[&str]) -> (tempfile::TempDir, PathBuf) {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("run");
-    let sets = [
+    let mut sets = vec![
         "experiment.iterations=1",
         "experiment.episodes=2",
         "initial.episodes=3",
-        set,
     ];
+    sets.extend_from_slice(more);
     run_to_end("cartpole-cem.toml", &out, &sets, Duration::from_secs(120));
     (dir, out)
 }
@@ -179,7 +179,7 @@ fn short_run(set: &str) -> (tempfile::TempDir, PathBuf) {
 /// more samples than a period has substeps stop the run, naming the key.
 #[test]
 fn samples_inside_the_periods_are_recorded_and_trained_on() {
-    let (dir, out) = short_run("model.substate_samples=1");
+    let (dir, out) = short_run(&["model.substate_samples=1"]);
     let rows = read_csv(&out.join("dataset.csv"));
     let subs = read_csv(&out.join("substates.csv"));
     assert!(rows.len() > 100, "{} rows", rows.len());
@@ -219,28 +219,39 @@ fn samples_inside_the_periods_are_recorded_and_trained_on() {
 
 /// `[model] distance_features`: a run trains its models with the derived input and its
 /// controller plans over them (the run completes; every model file carries the feature
-/// and takes s + 1 + m inputs).
+/// and takes s + 1 + m inputs); with `feature_members = 1` of an ensemble of two, member
+/// 1 is trained without it.
 #[test]
 fn distance_features_reach_the_models() {
-    let (_dir, out) = short_run("model.distance_features=[{indices=[1],target=[0.0]}]");
-    let models: Vec<PathBuf> = std::fs::read_dir(out.join("models"))
-        .unwrap()
-        .map(|e| e.unwrap().path())
-        .filter(|p| p.extension().is_some_and(|e| e == "json"))
-        .collect();
-    assert!(!models.is_empty(), "no model files");
-    for path in &models {
-        let model = mbmpc::model::load(path).unwrap_or_else(|e| panic!("{e}"));
-        assert_eq!(model.features.len(), 1, "{}", path.display());
-        assert_eq!(model.features[0].indices, vec![1]);
-        assert_eq!(model.mlp.input_dim(), 4 + 1 + 1, "{}", path.display());
+    let feature = "model.distance_features=[{indices=[1],target=[0.0]}]";
+    for (more, plain_member) in [
+        (vec![feature], false),
+        (
+            vec![feature, "model.ensemble=2", "model.feature_members=1"],
+            true,
+        ),
+    ] {
+        let (_dir, out) = short_run(&more);
+        let models: Vec<PathBuf> = std::fs::read_dir(out.join("models"))
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .filter(|p| p.extension().is_some_and(|e| e == "json"))
+            .collect();
+        let mut counts = [0usize; 2];
+        for path in &models {
+            let model = mbmpc::model::load(path).unwrap_or_else(|e| panic!("{e}"));
+            let member = path.to_string_lossy().contains(".m1.");
+            let f = model.features.len();
+            assert_eq!(f, usize::from(!member), "{}", path.display());
+            assert_eq!(model.mlp.input_dim(), 4 + f + 1, "{}", path.display());
+            counts[usize::from(member)] += 1;
+        }
+        assert!(counts[0] > 0, "{more:?}: no model files");
+        assert_eq!(counts[1] > 0, plain_member, "{more:?}: {counts:?}");
+        let episodes = read_csv(&out.join("episodes.csv"));
+        let mpc = episodes.iter().filter(|r| r[2] == "mpc").count();
+        assert_eq!(mpc, 2, "{more:?}: {episodes:?}");
     }
-    let episodes = read_csv(&out.join("episodes.csv"));
-    assert_eq!(
-        episodes.iter().filter(|r| r[2] == "mpc").count(),
-        2,
-        "{episodes:?}"
-    );
 }
 
 /// Starts a long run and waits until its three children are up and an episode ran.

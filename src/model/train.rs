@@ -86,6 +86,10 @@ pub struct TrainConfig {
     /// none (the thesis' `[x, u]`); left out of the model file's metadata when empty.
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub distance_features: Vec<DistanceFeature>,
+    /// With an ensemble, only members 0..k see the distance features; the others are
+    /// trained on `[x, u]` alone (ours). `None` (the default): every member sees them.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub feature_members: Option<usize>,
 }
 
 impl Default for TrainConfig {
@@ -108,6 +112,7 @@ impl Default for TrainConfig {
             failed_episode_copies: 1,
             substate_samples: 0,
             distance_features: Vec::new(),
+            feature_members: None,
         }
     }
 }
