@@ -304,12 +304,7 @@ impl DynamicsModel {
     fn fill_input(&self, xs: &[f32], us: &[f32], n: usize, ws: &mut Workspace) {
         let (s, m) = (self.state_dim + self.features.len(), self.action_dim);
         let mut aug = std::mem::take(&mut ws.scratch3);
-        let xs = if self.features.is_empty() {
-            xs
-        } else {
-            features::augment(&self.features, xs, self.state_dim, n, &mut aug);
-            &aug[..]
-        };
+        let xs = features::state_input(&self.features, xs, self.state_dim, n, &mut aug);
         // Multiplying by 1/std (computed once per call) instead of dividing every value.
         let mut inv_std = std::mem::take(&mut ws.scratch2);
         inv_std.clear();
@@ -442,11 +437,13 @@ impl Dynamics for DynamicsModel {
         }
         self.mlp.backward(ws, &g_out, None, true);
         ws.scratch = g_out;
+        let f = self.features.len();
+        let mut g_phi = std::mem::take(&mut ws.scratch2);
+        g_phi.clear();
+        g_phi.resize(f, 0.0);
         let gin = self.mlp.grad_input(ws);
         let std = &self.input_norm.std;
-        let f = self.features.len();
         let d_in = s + f + m;
-        let mut g_phi = vec![0f32; f];
         for i in 0..n {
             let row = &gin[i * d_in..(i + 1) * d_in];
             for j in 0..s {
@@ -463,6 +460,7 @@ impl Dynamics for DynamicsModel {
                 gu[i * m + j] = row[s + f + j] / std[s + f + j];
             }
         }
+        ws.scratch2 = g_phi;
     }
 }
 

@@ -74,6 +74,22 @@ pub fn check(features: &[DistanceFeature], state_dim: usize) -> Result<(), Strin
     Ok(())
 }
 
+/// The state part of the network's input for n rows of `xs` (n × s): `xs` itself without
+/// features, else `[x, φ(x)]` (n × (s + F)) written into `buf`.
+pub fn state_input<'a>(
+    features: &[DistanceFeature],
+    xs: &'a [f32],
+    s: usize,
+    n: usize,
+    buf: &'a mut Vec<f32>,
+) -> &'a [f32] {
+    if features.is_empty() {
+        return xs;
+    }
+    augment(features, xs, s, n, buf);
+    buf
+}
+
 /// Writes `[x, φ(x)]` for n rows of `xs` (n × s) into `out` (n × (s + F)).
 pub fn augment(features: &[DistanceFeature], xs: &[f32], s: usize, n: usize, out: &mut Vec<f32>) {
     let w = s + features.len();

@@ -328,12 +328,7 @@ pub fn train_from(
     let d_in = sf + m;
     // [x, φ(x)] of every row (x itself without features).
     let mut aug = Vec::new();
-    let xa: &[f32] = if feats.is_empty() {
-        &data.x
-    } else {
-        features::augment(feats, &data.x, s, n, &mut aug);
-        &aug
-    };
+    let xa = features::state_input(feats, &data.x, s, n, &mut aug);
 
     let mut rng = Pcg64Mcg::seed_from_u64(seed);
     let mut order: Vec<usize> = (0..n).collect();

@@ -345,12 +345,8 @@ impl Folded {
         aug: &mut Vec<f32>,
     ) {
         let s = self.state_dim;
-        let (first, k_first): (&[f32], usize) = if self.features.is_empty() {
-            (xs, s)
-        } else {
-            features::augment(&self.features, xs, s, n, aug);
-            (&aug[..], s + self.features.len())
-        };
+        let k_first = s + self.features.len();
+        let first = features::state_input(&self.features, xs, s, n, aug);
         let n_layers = self.layers.len();
         if hidden.len() < n_layers - 1 {
             hidden.resize(n_layers - 1, Vec::new());
