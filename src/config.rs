@@ -928,12 +928,45 @@ mod tests {
             let pd = &loaded.config.experiment.pd_candidates;
             // An option, off in every config (docs/insertion.md, twenty-fourth session).
             assert!(pd.is_empty(), "{name}: experiment.pd_candidates {pd:?}");
-            let samples = loaded.config.model.substate_samples;
-            // An option, off in every config (docs/insertion.md, twenty-fifth session).
-            assert_eq!(samples, 0, "{name}: model.substate_samples");
-            let features = &loaded.config.model.distance_features;
-            assert!(features.is_empty(), "{name}: model.distance_features");
-            copies.insert(name, loaded.config.model.failed_episode_copies);
+            let model = &loaded.config.model;
+            // The samples inside each control period and the distance features, on 3 of
+            // the 5 members, are in insertion-cem only (docs/insertion.md, twenty-fifth
+            // to twenty-seventh sessions).
+            let (samples, features, members) = match name.as_str() {
+                "insertion-cem" => (4, 3, Some(3)),
+                _ => (0, 0, None),
+            };
+            assert_eq!(
+                model.substate_samples, samples,
+                "{name}: model.substate_samples"
+            );
+            let found = model.distance_features.len();
+            assert_eq!(found, features, "{name}: model.distance_features");
+            assert_eq!(
+                model.feature_members, members,
+                "{name}: model.feature_members"
+            );
+            // Each feature measures from the task's own target: its indices and target
+            // values are among the success test's.
+            for feature in &model.distance_features {
+                let crate::task::Success::PointsNear {
+                    indices, target, ..
+                } = &loaded.config.task.success
+                else {
+                    panic!("{name}: distance features without a points_near success");
+                };
+                for (i, t) in feature.indices.iter().zip(&feature.target) {
+                    let k = indices.iter().position(|j| j == i);
+                    let k = k.unwrap_or_else(|| panic!("{name}: feature index {i}"));
+                    let off = (target[k] - *t as f64).abs();
+                    assert!(
+                        off < 1e-6,
+                        "{name}: feature index {i}: {t} vs {}",
+                        target[k]
+                    );
+                }
+            }
+            copies.insert(name, model.failed_episode_copies);
         }
         assert_eq!(copies.len(), 10, "{copies:?}");
         // Each config's comment and docs/insertion.md give the measurements behind its value.

@@ -54,6 +54,10 @@ fn insertion_cem_learns_in_a_ci_sized_run() {
         // refit after failures only would skip the models after successes (that
         // schedule has its own test, tests/refit_failure.rs).
         "experiment.refit=episode".into(),
+        // The config's samples inside each control period train on five times the rows,
+        // too slow for a debug build here; they have their own tests (run_cartpole,
+        // plant_cartpole, resume_kill). The distance features stay on.
+        "model.substate_samples=0".into(),
     ] {
         cmd.arg("--set").arg(set);
     }
@@ -114,6 +118,10 @@ fn insertion_cem_learns_in_a_ci_sized_run() {
         !mbmpc::model::member_path(&path, 5).exists(),
         "a sixth member was written"
     );
+    // The config's distance features (the peg's points from the hole's axis) on members
+    // 0-2, not on 3-4.
+    let features: Vec<usize> = members.iter().map(|m| m.features.len()).collect();
+    assert_eq!(features, [3, 3, 3, 0, 0], "distance features per member");
     // A refit before every episode: the iteration's second episode planned over its own
     // model.
     let second = dir
