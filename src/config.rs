@@ -948,22 +948,18 @@ mod tests {
             );
             // Each feature measures from the task's own target: its indices and target
             // values are among the success test's.
-            for feature in &model.distance_features {
-                let crate::task::Success::PointsNear {
+            let success = match &loaded.config.task.success {
+                crate::task::Success::PointsNear {
                     indices, target, ..
-                } = &loaded.config.task.success
-                else {
-                    panic!("{name}: distance features without a points_near success");
-                };
+                } => indices.iter().zip(target).collect(),
+                _ => std::collections::BTreeMap::new(),
+            };
+            for feature in &model.distance_features {
                 for (i, t) in feature.indices.iter().zip(&feature.target) {
-                    let k = indices.iter().position(|j| j == i);
-                    let k = k.unwrap_or_else(|| panic!("{name}: feature index {i}"));
-                    let off = (target[k] - *t as f64).abs();
-                    assert!(
-                        off < 1e-6,
-                        "{name}: feature index {i}: {t} vs {}",
-                        target[k]
-                    );
+                    let want = success.get(i).copied().copied();
+                    let want = want.unwrap_or_else(|| panic!("{name}: feature index {i}"));
+                    let off = (want - *t as f64).abs();
+                    assert!(off < 1e-6, "{name}: feature index {i}: {t} vs {want}");
                 }
             }
             copies.insert(name, model.failed_episode_copies);
