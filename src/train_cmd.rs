@@ -2,12 +2,14 @@
 //! writes the model file atomically and publishes `model_update_t`.
 
 use std::path::Path;
+use std::sync::atomic::{AtomicUsize, Ordering};
 
 use anyhow::{Context, Result};
 
 use crate::config::{Config, Refit};
 use crate::dataset;
-use crate::model::train::{train_from, TrainConfig, TrainReport};
+use crate::model::train::{train_from, TrainConfig, TrainError, TrainReport};
+use crate::model::{DynamicsModel, Transitions};
 use crate::msg::model_update_t;
 use crate::seeds::{episode_seed, stream_seed, Stream};
 
@@ -89,10 +91,9 @@ pub fn train_to_file(
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
     let seed = train_seed(config, iteration, episode);
-    let mut first = None;
-    // Member 0 is the model file itself; the others are written first, so that when the
-    // model file appears every member is in place.
-    for i in (0..config.model.ensemble.max(1)).rev() {
+    let members = config.model.ensemble.max(1);
+    let mut jobs = Vec::with_capacity(members);
+    for i in 0..members {
         let init = match init.map(|p| crate::model::member_path(p, i)) {
             Some(p) if i == 0 || p.is_file() => Some(
                 crate::model::file::load(&p)
@@ -100,21 +101,32 @@ pub fn train_to_file(
             ),
             _ => None,
         };
-        let member_seed = member_seed(seed, i);
-        let member_cfg;
         let cfg = match config.model.feature_members {
-            Some(k) if i >= k && !train_cfg.distance_features.is_empty() => {
-                member_cfg = TrainConfig {
-                    distance_features: Vec::new(),
-                    ..train_cfg.clone()
-                };
-                &member_cfg
-            }
-            _ => &train_cfg,
+            Some(k) if i >= k && !train_cfg.distance_features.is_empty() => TrainConfig {
+                distance_features: Vec::new(),
+                ..train_cfg.clone()
+            },
+            _ => train_cfg.clone(),
         };
-        let (model, report) = train_from(&t, cfg, member_seed, init.as_ref())
+        jobs.push(Member {
+            cfg,
+            seed: member_seed(seed, i),
+            init,
+        });
+    }
+    // The members are independent (each its own seed, start and data order): they train
+    // on as many threads as the machine has, with the same result as one after another.
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let mut trained = train_members(&t, &jobs, threads);
+    let mut first = None;
+    // Member 0 is the model file itself; the others are written first, so that when the
+    // model file appears every member is in place.
+    for i in (0..members).rev() {
+        let (model, report) = trained[i]
+            .take()
+            .with_context(|| format!("training member {i}: its thread panicked"))?
             .with_context(|| format!("training on {}", data.display()))?;
-        let meta = crate::model::ModelMeta::new(&report, iteration, member_seed, &config.model);
+        let meta = crate::model::ModelMeta::new(&report, iteration, jobs[i].seed, &config.model);
         let path = crate::model::member_path(out, i);
         crate::model::file::save(&path, &model, &meta)
             .with_context(|| format!("writing model {}", path.display()))?;
@@ -126,6 +138,54 @@ pub fn train_to_file(
     let hash = crate::model::file::file_sha256(out)
         .with_context(|| format!("hashing {}", out.display()))?;
     Ok((report, hash))
+}
+
+/// A trained member, or why it could not be.
+type Trained = Result<(DynamicsModel, TrainReport), TrainError>;
+
+/// One ensemble member's training job.
+struct Member {
+    cfg: TrainConfig,
+    seed: u64,
+    init: Option<DynamicsModel>,
+}
+
+/// Trains every member of `jobs` on `t`, on up to `threads` threads (members taken in
+/// turn by whichever thread is free); the results in the order of `jobs`, `None` for a
+/// member whose thread panicked. Each member's training is the same computation
+/// whichever thread runs it.
+fn train_members(t: &Transitions, jobs: &[Member], threads: usize) -> Vec<Option<Trained>> {
+    let one = |j: &Member| train_from(t, &j.cfg, j.seed, j.init.as_ref());
+    let threads = threads.clamp(1, jobs.len().max(1));
+    if threads == 1 {
+        return jobs.iter().map(|j| Some(one(j))).collect();
+    }
+    let next = AtomicUsize::new(0);
+    let mut results: Vec<Option<Trained>> = jobs.iter().map(|_| None).collect();
+    std::thread::scope(|scope| {
+        let handles: Vec<_> = (0..threads)
+            .map(|_| {
+                scope.spawn(|| {
+                    let mut done = Vec::new();
+                    loop {
+                        let i = next.fetch_add(1, Ordering::Relaxed);
+                        let Some(job) = jobs.get(i) else { break };
+                        done.push((i, one(job)));
+                    }
+                    done
+                })
+            })
+            .collect();
+        for h in handles {
+            // A member whose thread panicked stays `None`.
+            if let Ok(done) = h.join() {
+                for (i, r) in done {
+                    results[i] = Some(r);
+                }
+            }
+        }
+    });
+    results
 }
 
 pub fn run(
@@ -168,4 +228,75 @@ pub fn run(
         lcm.publish(&config.lcm.channels().model, &msg)?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::DistanceFeature;
+
+    /// A small nonlinear system, x' = x + 0.1 (sin x_1, u) per component pair.
+    fn data(rows: usize) -> Transitions {
+        let mut t = Transitions::new(2, 1);
+        for i in 0..rows {
+            let a = (i as f32 * 0.37).sin();
+            let b = (i as f32 * 0.11).cos();
+            let u = (i as f32 * 0.73).sin();
+            let x = [a, b];
+            let xn = [a + 0.1 * b.sin(), b + 0.1 * u];
+            t.push(&x, &[u], &xn, (i % 3) as i32).expect("row lengths");
+        }
+        t
+    }
+
+    #[test]
+    fn members_train_alike_on_one_thread_or_several() {
+        let t = data(600);
+        let base = TrainConfig {
+            epochs: 6,
+            hidden: vec![8],
+            ..TrainConfig::default()
+        };
+        let featured = TrainConfig {
+            distance_features: vec![DistanceFeature {
+                indices: vec![0, 1],
+                target: vec![0.5, 0.0],
+                radius: None,
+            }],
+            ..base.clone()
+        };
+        let first = train_from(&t, &base, 7, None).expect("trains").0;
+        let jobs: Vec<Member> = (0..5)
+            .map(|i| Member {
+                cfg: if i < 2 {
+                    featured.clone()
+                } else {
+                    base.clone()
+                },
+                seed: member_seed(7, i),
+                init: (i == 4).then(|| first.clone()),
+            })
+            .collect();
+        let strip = |r: Vec<Option<Trained>>| -> Vec<(DynamicsModel, usize, f32)> {
+            r.into_iter()
+                .map(|m| {
+                    let (model, rep) = m.expect("no panic").expect("trains");
+                    (model, rep.samples, rep.train_loss)
+                })
+                .collect()
+        };
+        let one = strip(train_members(&t, &jobs, 1));
+        // The members differ from each other (seeds, features, a warm start) ...
+        for i in 1..one.len() {
+            assert_ne!(one[i].0, one[i - 1].0, "members {} and {i}", i - 1);
+        }
+        // ... and each is the same whichever thread trained it, in the jobs' order.
+        for threads in [2, 3, 8] {
+            assert_eq!(
+                strip(train_members(&t, &jobs, threads)),
+                one,
+                "{threads} threads"
+            );
+        }
+    }
 }
