@@ -235,7 +235,7 @@ mod tests {
     use super::*;
     use crate::model::DistanceFeature;
 
-    /// A small nonlinear system, x' = x + 0.1 (sin x_1, u) per component pair.
+    /// A small nonlinear system: x' = x + 0.1 (sin x₁, u).
     fn data(rows: usize) -> Transitions {
         let mut t = Transitions::new(2, 1);
         for i in 0..rows {
