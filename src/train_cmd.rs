@@ -101,13 +101,10 @@ pub fn train_to_file(
             ),
             _ => None,
         };
-        let cfg = match config.model.feature_members {
-            Some(k) if i >= k && !train_cfg.distance_features.is_empty() => TrainConfig {
-                distance_features: Vec::new(),
-                ..train_cfg.clone()
-            },
-            _ => train_cfg.clone(),
-        };
+        let mut cfg = train_cfg.clone();
+        if config.model.feature_members.is_some_and(|k| i >= k) {
+            cfg.distance_features.clear();
+        }
         jobs.push(Member {
             cfg,
             seed: member_seed(seed, i),
@@ -157,9 +154,6 @@ struct Member {
 fn train_members(t: &Transitions, jobs: &[Member], threads: usize) -> Vec<Option<Trained>> {
     let one = |j: &Member| train_from(t, &j.cfg, j.seed, j.init.as_ref());
     let threads = threads.clamp(1, jobs.len().max(1));
-    if threads == 1 {
-        return jobs.iter().map(|j| Some(one(j))).collect();
-    }
     let next = AtomicUsize::new(0);
     let mut results: Vec<Option<Trained>> = jobs.iter().map(|_| None).collect();
     std::thread::scope(|scope| {
