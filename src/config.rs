@@ -930,10 +930,11 @@ mod tests {
             assert!(pd.is_empty(), "{name}: experiment.pd_candidates {pd:?}");
             let model = &loaded.config.model;
             // The samples inside each control period and the distance features, on 3 of
-            // the 5 members, are in the CEM configs of the insertion tasks only
-            // (docs/insertion.md, twenty-fifth to twenty-eighth sessions).
+            // the 5 members, are in the CEM configs of the insertion tasks and in
+            // insertion-shooting only (docs/insertion.md, twenty-fifth to thirtieth
+            // sessions).
             let (samples, features, members) = match name.as_str() {
-                "insertion-cem" | "obstacle-cem" => (4, 3, Some(3)),
+                "insertion-cem" | "obstacle-cem" | "insertion-shooting" => (4, 3, Some(3)),
                 _ => (0, 0, None),
             };
             assert_eq!(
